@@ -1,0 +1,8 @@
+"""piezoctl: experiment runner for piezo-driven nanopositioning control."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("piezoctl")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.1.0"

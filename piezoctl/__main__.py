@@ -1,0 +1,5 @@
+"""``python -m piezoctl``."""
+
+from piezoctl.cli import main
+
+main()

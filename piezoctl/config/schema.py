@@ -1,0 +1,248 @@
+"""Typed configuration objects.
+
+These frozen dataclasses are what the rest of piezoctl consumes; they are
+produced only by :func:`piezoctl.config.load_config`, which validates a YAML
+file against them.  Defaults reproduce the paper's set-up (Section 5 and 6.1),
+so a config may omit whole sections (``stage:``, ``calibration:``) and get the
+embedded virtual stage.
+
+Units are part of every field name or docstring: positions the user writes are
+in µm, voltages in V, times in s, angular velocities in rad/s.  Model
+coefficients are in sensor-volt units (1 V = 10 µm, eq 4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+CONTROLLERS = ("emk", "observer", "proposed")
+LEARNING_LAWS = ("continuous", "literal")
+REFERENCE_SHAPES = ("sine",)
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """Second-order model ``x'' + a1 x' + a2 x = b u`` (eq 3-4), sensor volts.
+
+    Attributes
+    ----------
+    a1 : float
+        Damping coefficient, 1/s.
+    a2 : float
+        Stiffness coefficient, 1/s^2.
+    b : float
+        Input coefficient, sensor V / (amplifier-input V · s^2).
+    source : str or None
+        File the model was read from, for provenance.
+    """
+
+    a1: float = 1.65e3
+    a2: float = 5.19e5
+    b: float = 5.53e5
+    source: str | None = None
+
+    @property
+    def static_gain(self) -> float:
+        """DC gain ``b / a2`` in sensor V per amplifier-input V."""
+        return self.b / self.a2
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """Control gains of one controller (Table 1).
+
+    ``controller`` names the law: ``emk`` (eq 61) uses lam and alpha;
+    ``observer`` (eq 62, 22-23) adds k1; ``proposed`` (eq 17-23, 34-35) adds
+    kp, kq, rho and learning_law.  Unused gains are zero.
+
+    Attributes
+    ----------
+    lam : float
+        λ, feedback gain on the filtered error r, 1/s.
+    alpha : float
+        α, filter gain of r = δe + α e (eq 14), 1/s.
+    k1 : float
+        Observer gain of eq 22-23, 1/s.
+    kp : float
+        Learning gain of eq 34.  With ``learning_law='continuous'`` (default)
+        it is a continuous-time gain and the update is
+        ``f̂_k = Sat_ρ(f̂_{k-N}) - kp·ΔT·r_k``; with ``'literal'`` the paper's
+        ``f̂_k = Sat_ρ(f̂_{k-N}) - kp·r_k`` (unstable at ΔT = 1e-4 s for Table 1).
+    kq : float
+        Learning output gain of eq 17/21, dimensionless.
+    rho : float
+        Saturation level ρ of eq 35 on the learnt f̂ (not given in the paper;
+        any ρ ≥ 1e4 behaves the same over 5 s), sensor V/s.
+    learning_law : str
+        ``'continuous'`` or ``'literal'``, see ``kp``.
+    source : str or None
+        File the gain set was read from.
+    """
+
+    controller: str
+    lam: float
+    alpha: float
+    k1: float = 0.0
+    kp: float = 0.0
+    kq: float = 0.0
+    rho: float = 1.0e5
+    learning_law: str = "continuous"
+    source: str | None = None
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Periodic reference ``x_d(t) = offset + trip/2 · (1 - cos ωt)``.
+
+    It starts at its lowest point with zero velocity, where the stage rests.
+
+    Attributes
+    ----------
+    shape : str
+        ``'sine'``.
+    trip_um : float
+        Peak-to-peak travel, µm.
+    offset_um : float
+        Lowest point of the trip, µm.
+    omega_rad_s : tuple of float
+        Angular velocities to run, rad/s.
+    duration_s : float
+        Length of one tracking run, s.
+    """
+
+    shape: str = "sine"
+    trip_um: float = 90.0
+    offset_um: float = 0.0
+    omega_rad_s: tuple[float, ...] = (10.0, 30.0, 50.0)
+    duration_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class DriftConfig:
+    """Thermal drift ``d(t) = offset + amplitude · sin(omega · t)``, sensor V/s^2."""
+
+    offset: float = 1.0e5
+    amplitude: float = 3.0e3
+    omega_rad_s: float = 1.0e-3
+
+
+@dataclass(frozen=True)
+class HysteresisConfig:
+    """Prandtl-Ishlinskii input hysteresis of the virtual stage.
+
+    The play-operator weights are designed so that the open-loop
+    ``calibration.omega_rad_s`` loop over the reference's trip is
+    ``loop_width_frac`` of the output range wide (widest vertical gap between
+    the branches) and its large-signal gain |Aout/Ain| equals b/a2.
+
+    Attributes
+    ----------
+    operators : int
+        Number of play operators besides the linear term.
+    loop_width_frac : float
+        Loop width as a fraction of the output range, 0 disables hysteresis.
+    max_threshold_frac : float
+        Largest play threshold as a fraction of the input half-span.
+    design_trip_um : float
+        Output trip (µm) at which the loop has that width and gain; smaller
+        trips see narrower loops, as on a real stack.
+    """
+
+    operators: int = 12
+    loop_width_frac: float = 0.13
+    max_threshold_frac: float = 0.9
+    design_trip_um: float = 90.0
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """The embedded virtual stage: physics, sensor and amplifier chain.
+
+    Attributes
+    ----------
+    model : ModelParams
+        True plant; differs from the nominal model in a1 (Section 5).
+    drift : DriftConfig
+        Thermal drift acting on x'' (sensor V/s^2).
+    hysteresis : HysteresisConfig
+        Input-side rate-independent hysteresis.
+    noise_v : float
+        Sensor noise, V rms (1 mV ≈ 10 nm).
+    seed : int
+        Seed of the noise generator.
+    adc_bits, dac_bits : int
+        Converter resolution; 0 disables quantization.
+    adc_range_v, dac_range_v : tuple of float
+        Converter input/output range, V.
+    amplifier_input_v : tuple of float
+        E-505 input range, V; the stage clamps its input to it.
+    travel_um : tuple of float
+        Stage travel, µm; references outside it are refused.
+    """
+
+    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
+    drift: DriftConfig = field(default_factory=DriftConfig)
+    hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
+    noise_v: float = 1.0e-3
+    seed: int = 0
+    adc_bits: int = 16
+    adc_range_v: tuple[float, float] = (-10.0, 10.0)
+    dac_bits: int = 16
+    dac_range_v: tuple[float, float] = (-10.0, 10.0)
+    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
+    travel_um: tuple[float, float] = (0.0, 100.0)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Static-hysteresis calibration (eq 5-7).
+
+    Attributes
+    ----------
+    omega_rad_s : float
+        Angular velocity of the open-loop sinusoid, rad/s (the paper: 1).
+    periods : int
+        Periods run; the first is discarded (virgin curve), the rest averaged.
+    include_drift : bool
+        Whether the stage's drift acts during calibration.  Off by default:
+        the paper's d(t) is the drift step of the tracking session, and a
+        drift present in calibration is absorbed into h1, so that the
+        feedforward would silently cancel it.
+    tolerance_um : float
+        How closely the output must span the reference's trip, µm.
+    """
+
+    omega_rad_s: float = 1.0
+    periods: int = 2
+    include_drift: bool = False
+    tolerance_um: float = 0.05
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole, validated experiment configuration.
+
+    Attributes
+    ----------
+    dt_s : float
+        Sampling period ΔT, s.
+    model : ModelParams
+        Nominal model the controllers use (eq 4).
+    gains : dict of str to GainSet
+        Gain sets keyed by controller name.
+    reference, stage, calibration
+        See their classes.
+    source : str or None
+        Path of the YAML file.
+    text : str
+        The YAML text as read, for provenance.
+    """
+
+    dt_s: float = 1.0e-4
+    model: ModelParams = field(default_factory=ModelParams)
+    gains: dict[str, GainSet] = field(default_factory=dict)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    stage: StageConfig = field(default_factory=StageConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    source: str | None = None
+    text: str = ""

@@ -1,0 +1,1 @@
+"""Physics: the second-order piezo model, play-operator hysteresis, the virtual stage."""

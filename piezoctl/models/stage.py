@@ -1,0 +1,266 @@
+"""The embedded virtual stage: the default plant of every command.
+
+Signal chain per sample k (positions in sensor volts, 1 V = 10 µm):
+
+1. the ADC reads ``x_k + n_k`` (Gaussian sensor noise), clipped to its range
+   and quantised to its resolution;
+2. the controller computes ``u_k``; the DAC quantises and clips it, the E-505
+   input clamps it to its range;
+3. the input passes the Prandtl-Ishlinskii hysteresis Γ;
+4. the second-order dynamics ``x'' + a1 x' + a2 x = b Γ[u] + d(t)`` advance
+   one sample exactly (zero-order hold, matrix exponential), with the thermal
+   drift ``d(t) = d0 + d1 sin(ω_d t)`` held over the sample.
+
+All physics is passed in (:class:`StagePhysics`); :func:`build_stage_physics`
+makes it from a config.  The per-sample kernels are numba functions so that
+the closed loop of :mod:`piezoctl.experiment.loop` compiles as a whole.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from piezoctl.config.schema import StageConfig
+from piezoctl.models.hysteresis import PlayHysteresis, design_play_hysteresis, play_step
+from piezoctl.models.plant import zoh_discretize
+from piezoctl.units import um_to_v
+
+# Layout of the stage parameter vector used by the numba kernels.
+P_PHI00, P_PHI01, P_PHI10, P_PHI11, P_G0, P_G1 = range(6)
+P_B, P_W0, P_D0, P_D1, P_DW = range(6, 11)
+P_ADC_LSB, P_ADC_LO, P_ADC_HI = range(11, 14)
+P_DAC_LSB, P_DAC_LO, P_DAC_HI = range(14, 17)
+P_AMP_LO, P_AMP_HI, P_DT = range(17, 20)
+N_STAGE_PARAMS = 20
+
+
+@dataclass(frozen=True)
+class Converter:
+    """An ADC or DAC: range in V and resolution in bits (0: ideal, clip only)."""
+
+    lo_v: float
+    hi_v: float
+    bits: int
+
+    @property
+    def lsb_v(self) -> float:
+        """Size of one code in V (0 for an ideal converter)."""
+        return 0.0 if self.bits == 0 else (self.hi_v - self.lo_v) / (2**self.bits - 1)
+
+
+@dataclass(frozen=True)
+class StagePhysics:
+    """Everything the virtual stage simulates, in SI and sensor-volt units.
+
+    Attributes
+    ----------
+    a1, a2, b : float
+        True plant coefficients (1/s, 1/s^2, 1/s^2 per V).
+    dt_s : float
+        Sampling period, s.
+    hysteresis : PlayHysteresis
+        Input-side hysteresis.
+    drift_offset, drift_amplitude : float
+        d0 and d1 of the drift, sensor V/s^2.
+    drift_omega_rad_s : float
+        ω_d of the drift, rad/s.
+    noise_v : float
+        Sensor noise, V rms.
+    adc, dac : Converter
+        Converters.
+    amplifier_input_v : tuple of float
+        E-505 input clamp, V.
+    """
+
+    a1: float
+    a2: float
+    b: float
+    dt_s: float
+    hysteresis: PlayHysteresis
+    drift_offset: float = 0.0
+    drift_amplitude: float = 0.0
+    drift_omega_rad_s: float = 0.0
+    noise_v: float = 0.0
+    adc: Converter = Converter(-10.0, 10.0, 0)
+    dac: Converter = Converter(-10.0, 10.0, 0)
+    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
+
+    def kernel_params(self) -> np.ndarray:
+        """Pack the scalar physics into the float64 vector the kernels read."""
+        zoh = zoh_discretize(self.a1, self.a2, self.dt_s)
+        p = np.zeros(N_STAGE_PARAMS)
+        p[[P_PHI00, P_PHI01, P_PHI10, P_PHI11]] = zoh.phi.ravel()
+        p[[P_G0, P_G1]] = zoh.gamma
+        p[P_B], p[P_W0] = self.b, self.hysteresis.w0
+        p[P_D0], p[P_D1], p[P_DW] = self.drift_offset, self.drift_amplitude, self.drift_omega_rad_s
+        p[P_ADC_LSB], p[P_ADC_LO], p[P_ADC_HI] = self.adc.lsb_v, self.adc.lo_v, self.adc.hi_v
+        p[P_DAC_LSB], p[P_DAC_LO], p[P_DAC_HI] = self.dac.lsb_v, self.dac.lo_v, self.dac.hi_v
+        p[P_AMP_LO], p[P_AMP_HI] = self.amplifier_input_v
+        p[P_DT] = self.dt_s
+        return p
+
+
+def build_stage_physics(cfg: StageConfig, dt_s: float, *, drift: bool = True, noise: bool = True) -> StagePhysics:
+    """Make the virtual stage's physics from its config.
+
+    The hysteresis is designed at ``cfg.hysteresis.design_trip_um``: the input
+    half-span that gives that trip through the static gain b/a2.
+
+    Parameters
+    ----------
+    cfg : StageConfig
+    dt_s : float
+        Sampling period, s.
+    drift, noise : bool
+        Switch the drift or the sensor noise off (e.g. for calibration).
+    """
+    m = cfg.model
+    h = cfg.hysteresis
+    half_span_v = um_to_v(h.design_trip_um) / 2.0 / (m.b / m.a2)
+    hyst = design_play_hysteresis(half_span_v, h.loop_width_frac, h.operators, h.max_threshold_frac)
+    return StagePhysics(
+        a1=m.a1,
+        a2=m.a2,
+        b=m.b,
+        dt_s=dt_s,
+        hysteresis=hyst,
+        drift_offset=cfg.drift.offset if drift else 0.0,
+        drift_amplitude=cfg.drift.amplitude if drift else 0.0,
+        drift_omega_rad_s=cfg.drift.omega_rad_s,
+        noise_v=cfg.noise_v if noise else 0.0,
+        adc=Converter(*cfg.adc_range_v, cfg.adc_bits),
+        dac=Converter(*cfg.dac_range_v, cfg.dac_bits),
+        amplifier_input_v=tuple(cfg.amplifier_input_v),
+    )
+
+
+@njit(cache=True, inline="always")
+def quantize(v, lsb, lo, hi):
+    """Clip ``v`` to [lo, hi] and round it to the nearest code of size ``lsb``."""
+    if v < lo:
+        v = lo
+    elif v > hi:
+        v = hi
+    if lsb > 0.0:
+        v = lo + np.floor((v - lo) / lsb + 0.5) * lsb
+        if v > hi:
+            v = hi
+    return v
+
+
+@njit(cache=True, inline="always")
+def stage_measure(p, xv, noise):
+    """ADC reading of the position ``xv[0]`` plus ``noise`` (V)."""
+    return quantize(xv[0] + noise, p[P_ADC_LSB], p[P_ADC_LO], p[P_ADC_HI])
+
+
+@njit(cache=True, inline="always")
+def stage_apply(p, xv, play, weights, thresholds, u_cmd, t):
+    """Apply ``u_cmd`` (V) over one sample from time ``t`` (s).
+
+    Updates the state ``xv = [x, x']`` and the play outputs in place and
+    returns the voltage that reached the amplifier input after the DAC and
+    the clamp.
+    """
+    u = quantize(u_cmd, p[P_DAC_LSB], p[P_DAC_LO], p[P_DAC_HI])
+    if u < p[P_AMP_LO]:
+        u = p[P_AMP_LO]
+    elif u > p[P_AMP_HI]:
+        u = p[P_AMP_HI]
+    g = play_step(p[P_W0], weights, thresholds, play, u)
+    w = p[P_B] * g + p[P_D0] + p[P_D1] * np.sin(p[P_DW] * t)
+    x, v = xv[0], xv[1]
+    xv[0] = p[P_PHI00] * x + p[P_PHI01] * v + p[P_G0] * w
+    xv[1] = p[P_PHI10] * x + p[P_PHI11] * v + p[P_G1] * w
+    return u
+
+
+@njit(cache=True)
+def run_open_loop(p, weights, thresholds, xv, play, u_cmd, noise, t0, y_out, u_out):
+    """Drive the stage open loop with a command sequence.
+
+    ``y_out[k]`` is the ADC reading at sample k, taken before ``u_cmd[k]`` is
+    applied; ``u_out[k]`` is the voltage that reached the amplifier.
+    """
+    dt = p[P_DT]
+    for k in range(u_cmd.size):
+        y_out[k] = stage_measure(p, xv, noise[k])
+        u_out[k] = stage_apply(p, xv, play, weights, thresholds, u_cmd[k], t0 + k * dt)
+
+
+class VirtualStage:
+    """A stateful virtual stage with a sample-by-sample interface.
+
+    Parameters
+    ----------
+    physics : StagePhysics
+    seed : int
+        Seed of the sensor-noise generator.
+    x0_v : float
+        Initial position, sensor V (at rest).
+
+    Notes
+    -----
+    ``read_v`` returns the ADC reading at the current sample; ``write_v``
+    applies a command for one sample and advances time.  The fused loops in
+    :mod:`piezoctl.experiment.loop` use the same kernels without the Python
+    overhead.
+    """
+
+    def __init__(self, physics: StagePhysics, seed: int = 0, x0_v: float = 0.0):
+        self.physics = physics
+        self.params = physics.kernel_params()
+        self.seed = int(seed)
+        self.x0_v = float(x0_v)
+        self.reset()
+
+    def reset(self) -> None:
+        """Return to rest at ``x0_v``, demagnetised, time zero, noise reseeded."""
+        self.xv = np.array([self.x0_v, 0.0])
+        self.play = np.zeros(self.physics.hysteresis.n)
+        self.k = 0
+        self.rng = np.random.default_rng(self.seed)
+
+    @property
+    def t_s(self) -> float:
+        """Time of the current sample, s."""
+        return self.k * self.physics.dt_s
+
+    def noise(self, n: int) -> np.ndarray:
+        """Draw the next ``n`` sensor-noise samples (V) from this stage's generator."""
+        if self.physics.noise_v == 0.0:
+            return np.zeros(n)
+        return self.rng.standard_normal(n) * self.physics.noise_v
+
+    def read_v(self) -> float:
+        """ADC reading of the position now, sensor V."""
+        return float(stage_measure(self.params, self.xv, self.noise(1)[0]))
+
+    def write_v(self, u_v: float) -> float:
+        """Apply ``u_v`` for one sample; return the voltage the amplifier got."""
+        h = self.physics.hysteresis
+        u = stage_apply(self.params, self.xv, self.play, h.weights, h.thresholds_v, float(u_v), self.t_s)
+        self.k += 1
+        return float(u)
+
+    def run_open_loop(self, u_cmd_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Drive the stage with a whole command sequence.
+
+        Returns
+        -------
+        y_v : ndarray, shape (K,)
+            ADC readings, sensor V, ``y_v[k]`` taken before ``u_cmd_v[k]``.
+        u_v : ndarray, shape (K,)
+            Voltages that reached the amplifier, V.
+        """
+        u_cmd = np.ascontiguousarray(u_cmd_v, dtype=float)
+        y = np.empty_like(u_cmd)
+        u = np.empty_like(u_cmd)
+        h = self.physics.hysteresis
+        run_open_loop(self.params, h.weights, h.thresholds_v, self.xv, self.play, u_cmd,
+                      self.noise(u_cmd.size), self.t_s, y, u)
+        self.k += u_cmd.size
+        return y, u

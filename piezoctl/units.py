@@ -1,0 +1,26 @@
+"""Units used throughout piezoctl.
+
+Internally positions are in *sensor volts* exactly as in eq (4) of the paper:
+the capacitive sensor of the P-517.3CD gives 1 V per 10 µm.  The identified
+model ``b / (s^2 + a1 s + a2)`` maps amplifier-input volts to sensor volts, and
+its coefficients are only valid in those units (with x in µm the identified b
+makes every controller unstable).  Users see µm at every boundary: configs,
+printed tables and HDF5 traces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Sensor scale of the P-517.3CD with the E-505 sensor module, µm per volt.
+UM_PER_V: float = 10.0
+
+
+def um_to_v(x_um):
+    """Convert a position from µm to sensor volts (scalar or array)."""
+    return np.asarray(x_um, dtype=float) / UM_PER_V if np.ndim(x_um) else float(x_um) / UM_PER_V
+
+
+def v_to_um(x_v):
+    """Convert a position from sensor volts to µm (scalar or array)."""
+    return np.asarray(x_v, dtype=float) * UM_PER_V if np.ndim(x_v) else float(x_v) * UM_PER_V
