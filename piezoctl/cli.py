@@ -1,0 +1,147 @@
+"""The ``piezoctl`` command line: one thin function per subcommand.
+
+Commands compute through :mod:`piezoctl.experiment` and write through
+:mod:`piezoctl.io`; here we only parse options, print and map errors to exit
+codes.  A user's mistake (a bad config, an out-of-range option, a missing
+file) is one line on stderr and a non-zero exit code, never a traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from piezoctl import __version__
+from piezoctl.errors import PiezoctlError
+
+app = typer.Typer(
+    name="piezoctl",
+    help="Experiment runner for observer-based repetitive-learning control of piezo nanopositioning stages.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+class ControllerName(str, Enum):
+    """The paper's controllers."""
+
+    emk = "emk"
+    observer = "observer"
+    proposed = "proposed"
+
+
+ConfigArg = Annotated[
+    Optional[Path],
+    typer.Argument(help="Experiment config (YAML). Omitted: the paper's set-up on the built-in virtual stage.",
+                   show_default=False),
+]
+OutOpt = Annotated[
+    Optional[Path],
+    typer.Option("--out", help="Run folder to create (new or empty). Default: runs/<time>-<config>-..."),
+]
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"piezoctl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    """piezoctl: identify, calibrate and control a piezo stage (virtual by default)."""
+
+
+def _fail(exc: PiezoctlError) -> None:
+    for line in str(exc).splitlines() or [type(exc).__name__]:
+        typer.echo(f"error: {line}", err=True)
+    raise typer.Exit(code=exc.exit_code)
+
+
+def _load(config: Path | None):
+    from piezoctl.config import dump_config, load_config
+    from piezoctl.config.schema import Config
+
+    cfg = Config() if config is None else load_config(config)
+    return cfg, dump_config(cfg)
+
+
+@app.command()
+def calibrate(
+    config: ConfigArg = None,
+    out: OutOpt = None,
+) -> None:
+    """Calibrate the static hysteresis (eq 5-7) with a 1 rad/s open-loop loop; writes hysteresis.h5."""
+    from piezoctl.experiment.calibrate import calibrate as run_calibration
+    from piezoctl.io.hysteresis_file import save_hysteresis
+    from piezoctl.io.rundir import default_run_dir, staged_run_dir
+
+    try:
+        cfg, text = _load(config)
+        result = run_calibration(cfg)
+        folder = out or default_run_dir(cfg.source, "calibrate")
+        with staged_run_dir(folder) as tmp:
+            (tmp / "config.yaml").write_text(text)
+            save_hysteresis(tmp / "hysteresis.h5", result.hysteresis, result.u_loop_v, result.y_loop_v)
+    except PiezoctlError as exc:
+        _fail(exc)
+    h = result.hysteresis
+    typer.echo(f"A_in = {h.a_in_v:.4f} V, A_out = {h.a_out_v * 10:.4f} µm ({h.a_out_v:.4f} V), "
+               f"|A_out/A_in| = {h.a_out_v / h.a_in_v:.4f} (b/a2 = {cfg.model.static_gain:.4f})")
+    typer.echo(f"loop width = {100 * result.loop_width_frac:.1f} % of the output range; "
+               f"input {result.u_lo_v:.3f}..{result.u_lo_v + result.u_span_v:.3f} V "
+               f"({result.iterations} iterations)")
+    typer.echo(f"model (8) vs stage loop: max error {result.model_error_um:.3f} µm")
+    typer.echo(f"wrote {folder / 'hysteresis.h5'}")
+
+
+@app.command()
+def simulate(
+    config: ConfigArg = None,
+    controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")] = ControllerName.proposed,
+    omega: Annotated[Optional[float], typer.Option("--omega", "-w", min=1e-3, max=1e4,
+                                                   help="Reference angular velocity, rad/s. Default: the config's first.")] = None,
+    duration: Annotated[Optional[float], typer.Option("--duration", "-d", min=1e-3, max=3600.0,
+                                                      help="Run length, s. Default: the config's.")] = None,
+    hysteresis: Annotated[Optional[Path], typer.Option("--hysteresis", exists=True, dir_okay=False,
+                                                       help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
+    out: OutOpt = None,
+) -> None:
+    """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
+    from piezoctl.experiment.calibrate import load_or_calibrate
+    from piezoctl.experiment.output import write_tracking_folder
+    from piezoctl.experiment.simulate import run_tracking
+    from piezoctl.io.rundir import default_run_dir
+
+    try:
+        cfg, text = _load(config)
+        w = cfg.reference.omega_rad_s[0] if omega is None else omega
+        table, origin = load_or_calibrate(cfg, hysteresis)
+        result = run_tracking(cfg, controller.value, w, table, duration)
+        folder = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
+        write_tracking_folder(folder, text, [result], kind="simulate", hysteresis=table,
+                              extra_attrs={"feedforward": origin})
+    except PiezoctlError as exc:
+        _fail(exc)
+    m = result.metrics
+    typer.echo(f"{controller.value} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
+               f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "
+               f"max |e| {m.max_abs_e_um:.3f} µm), u in {m.u_min_v:.2f}..{m.u_max_v:.2f} V")
+    typer.echo(f"wrote {folder}")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

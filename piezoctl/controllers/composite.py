@@ -1,0 +1,130 @@
+"""Controller step objects: EMK (eq 61), observer-based (eq 62), proposed (eq 17).
+
+Each controller is a pure step object: ``reset()`` and
+``step(x, x_d, dx_d, ddx_d, phase) -> u``.  It knows nothing of devices, so
+the same object drives a simulation and a hardware session.  All three share
+:func:`piezoctl.controllers.law.composite_step`; they differ only in which
+gains are active.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from piezoctl.config.schema import GainSet, ModelParams
+from piezoctl.controllers.law import (
+    C_A1, C_A2, C_ALPHA, C_B, C_DT, C_K1, C_KAPPA, C_KP, C_KQ, C_LAM, C_N, C_RHO,
+    N_CTRL_PARAMS, N_CTRL_STATE, PARTS, composite_step, memory_length,
+)
+from piezoctl.errors import ConfigError
+from piezoctl.models.static import StaticHysteresis
+
+
+class CompositeController:
+    """The discrete composite law, configured as one of the paper's controllers.
+
+    Parameters
+    ----------
+    gains : GainSet
+        ``gains.controller`` selects the law: ``emk``, ``observer`` or ``proposed``.
+    model : ModelParams
+        Nominal model (a1, a2, b) in sensor-volt units.
+    dt_s : float
+        Sampling period ΔT, s.
+    period_s : float
+        Period T of the reference, s (the learning memory's delay).
+    feedforward : StaticHysteresis, optional
+        Calibrated static hysteresis; without it H ≡ 0.
+
+    Attributes
+    ----------
+    name : str
+        Controller name.
+    parts : ndarray, shape (6,)
+        After each step: u1, u2, u3 (V), d̂ (V/s^2), f̂ (V/s), r (V/s).
+    part_names : tuple of str
+        Names of the parts this controller has (EMK has no d̂, f̂, u3).
+    """
+
+    def __init__(
+        self,
+        gains: GainSet,
+        model: ModelParams,
+        dt_s: float,
+        period_s: float,
+        feedforward: StaticHysteresis | None = None,
+    ):
+        ff = feedforward if feedforward is not None else StaticHysteresis.none()
+        if gains.controller not in ("emk", "observer", "proposed"):
+            raise ConfigError(f"controller = {gains.controller!r} unknown; allowed: emk, observer, proposed")
+        if not period_s > 0:
+            raise ConfigError(f"reference period = {period_s} s must be > 0 s")
+        self.name = gains.controller
+        self.gains = gains
+        self.model = model
+        self.dt_s = float(dt_s)
+        self.period_s = float(period_s)
+        self.feedforward = ff
+        learning = gains.controller == "proposed"
+        p = np.zeros(N_CTRL_PARAMS)
+        p[C_A1], p[C_A2], p[C_B] = model.a1, model.a2, model.b
+        p[C_ALPHA], p[C_LAM] = gains.alpha, gains.lam
+        p[C_K1] = gains.k1 if gains.controller != "emk" else 0.0
+        p[C_KQ] = gains.kq if learning else 0.0
+        p[C_KP] = (gains.kp * dt_s if gains.learning_law == "continuous" else gains.kp) if learning else 0.0
+        p[C_RHO] = gains.rho
+        p[C_DT] = dt_s
+        p[C_N] = period_s / dt_s if learning else 0.0
+        p[C_KAPPA] = ff.kappa
+        self.params = p
+        self.table = np.ascontiguousarray(ff.h1_v, dtype=float)
+        self.part_names = {
+            "emk": ("u1", "u2"),
+            "observer": ("u1", "u2", "d_hat"),
+            "proposed": ("u1", "u2", "u3", "d_hat", "f_hat"),
+        }[self.name]
+        self.parts = np.zeros(len(PARTS))
+        self.reset()
+
+    @property
+    def period_samples(self) -> float:
+        """Learning delay N = T/ΔT in samples (non-integer in general)."""
+        return self.period_s / self.dt_s
+
+    def reset(self) -> None:
+        """Clear the observer, the learning memory and the derivative history."""
+        self.state = np.zeros(N_CTRL_STATE)
+        self.memory = np.zeros(memory_length(self.params[C_N]))
+        self.parts[:] = 0.0
+
+    def step(self, x_v: float, x_d_v: float, dx_d_v_s: float, ddx_d_v_s2: float, phase_rad: float) -> float:
+        """Compute u_k from the measurement and the reference at sample k.
+
+        Parameters
+        ----------
+        x_v : float
+            Measured position, sensor V.
+        x_d_v, dx_d_v_s, ddx_d_v_s2 : float
+            Reference and its analytic derivatives (V, V/s, V/s^2).
+        phase_rad : float
+            Reference phase ω t_k, rad (for H of eq 6).
+
+        Returns
+        -------
+        float
+            Amplifier input u_k, V (not clamped: the device guards it).
+        """
+        return float(composite_step(self.params, self.state, self.memory, self.table,
+                                    float(x_v), float(x_d_v), float(dx_d_v_s), float(ddx_d_v_s2),
+                                    float(phase_rad), self.parts))
+
+
+def make_controller(
+    gains: GainSet,
+    model: ModelParams,
+    dt_s: float,
+    period_s: float,
+    feedforward: StaticHysteresis | None = None,
+) -> CompositeController:
+    """Build the controller named by ``gains.controller``."""
+    return CompositeController(gains, model, dt_s, period_s, feedforward)

@@ -1,0 +1,116 @@
+"""The discrete composite control law of eq (17)-(23), (34)-(35) as one kernel.
+
+The paper's three controllers are nested special cases of eq (17):
+
+* observer-based (eq 62) is the proposed law with the learning term off
+  (kq = 0);
+* EMK (eq 61) is the observer-based law with the observer off (k1 = 0, so
+  d̂ ≡ 0).
+
+So one numba kernel, :func:`composite_step`, implements all three and is
+shared by the step objects (hardware sessions, tests) and the fused
+simulation loop.
+
+Discretisation choices (eq 9 is a forward difference, which a causal
+controller cannot evaluate on measured signals):
+
+* δx_k = (x_k - x_{k-1}) / ΔT, a backward difference, with δx_0 = 0;
+* δx_d, δ²x_d are the reference's analytic derivatives;
+* r_k = δx_k - δx_d,k + α (x_k - x_d,k)  (eq 14);
+* observer: d̂_k = z_k + k1 r_k, z_{k+1} = z_k + ΔT k1 [ ... - b u_k - d̂_k ]
+  (eq 22-23, forward Euler of δz);
+* learning (eq 34-35): f̂_k = Sat_ρ(f̂(t_k - T)) - κ_p r_k with κ_p = kp·ΔT
+  (``continuous``, default) or κ_p = kp (``literal``), and f̂_k = -κ_p (t_k/T) r_k
+  during the first period.  The memory delays by exactly one reference period
+  T = N ΔT with N non-integer, by linear interpolation between the two stored
+  samples around t_k - T.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from piezoctl.models.static import phase_lookup
+
+# Parameter vector layout.
+C_A1, C_A2, C_B, C_ALPHA, C_LAM, C_K1, C_KQ, C_KP, C_RHO, C_DT, C_N, C_KAPPA = range(12)
+N_CTRL_PARAMS = 12
+# State vector layout.
+S_XPREV, S_Z, S_K = range(3)
+N_CTRL_STATE = 3
+# Parts written by each step, in this order.
+PARTS = ("u1", "u2", "u3", "d_hat", "f_hat", "r")
+I_U1, I_U2, I_U3, I_DHAT, I_FHAT, I_R = range(6)
+
+
+def memory_length(period_samples: float) -> int:
+    """Ring-buffer length that holds one period plus the interpolation neighbour."""
+    return int(np.floor(period_samples)) + 2 if period_samples > 0 else 1
+
+
+@njit(cache=True)
+def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
+    """One sample of the composite law; returns u (amplifier-input V).
+
+    Parameters
+    ----------
+    p : ndarray, shape (N_CTRL_PARAMS,)
+        Model, gains, ΔT, period in samples N (0: no learning) and κ = Ain/Aout.
+    s : ndarray, shape (N_CTRL_STATE,)
+        State: previous x (V), observer z (V/s^2), sample index k.  Updated.
+    mem : ndarray, shape (L,)
+        Ring buffer of f̂ (sensor V/s), L = floor(N) + 2.  Updated.
+    table : ndarray, shape (M,)
+        h1 over one period of the phase, sensor V.
+    x : float
+        Measured position, sensor V.
+    xd, dxd, ddxd : float
+        Reference position (V), velocity (V/s), acceleration (V/s^2).
+    phase : float
+        Reference phase ω t_k, rad.
+    parts : ndarray, shape (6,)
+        Receives u1, u2, u3 (V), d̂ (V/s^2), f̂ (V/s), r (V/s).
+    """
+    a1, a2, b = p[C_A1], p[C_A2], p[C_B]
+    alpha, lam, k1, kq, kp = p[C_ALPHA], p[C_LAM], p[C_K1], p[C_KQ], p[C_KP]
+    dt, nper, kappa = p[C_DT], p[C_N], p[C_KAPPA]
+    k = int(s[S_K])
+    dx = 0.0 if k == 0 else (x - s[S_XPREV]) / dt
+    e = x - xd
+    r = dx - dxd + alpha * e
+    d_hat = s[S_Z] + k1 * r
+    base = a1 * dx + a2 * x - alpha * dx + alpha * dxd + ddxd
+    h_ff = b * kappa * phase_lookup(table, phase)
+
+    f_hat = 0.0
+    if nper > 0.0:
+        if k <= nper:
+            f_hat = -kp * (k / nper) * r
+        else:
+            n0 = int(np.floor(nper))
+            frac = nper - n0
+            m = mem.size
+            f_del = (1.0 - frac) * mem[(k - n0) % m] + frac * mem[(k - n0 - 1) % m]
+            rho = p[C_RHO]
+            if f_del > rho:
+                f_del = rho
+            elif f_del < -rho:
+                f_del = -rho
+            f_hat = f_del - kp * r
+        mem[k % mem.size] = f_hat
+
+    u1 = (base - d_hat - lam * r) / b
+    u2 = -h_ff / b
+    u3 = kq * f_hat / b
+    u = u1 + u2 + u3
+    s[S_Z] += dt * k1 * (base - h_ff - b * u - d_hat)
+    s[S_XPREV] = x
+    s[S_K] = k + 1
+    parts[I_U1] = u1
+    parts[I_U2] = u2
+    parts[I_U3] = u3
+    parts[I_DHAT] = d_hat
+    parts[I_FHAT] = f_hat
+    parts[I_R] = r
+    return u

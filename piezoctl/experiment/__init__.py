@@ -1,0 +1,1 @@
+"""Experiments: calibration and closed-loop tracking on a stage."""

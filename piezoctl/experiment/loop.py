@@ -1,0 +1,48 @@
+"""The fused closed loop: virtual stage + composite controller, compiled whole.
+
+This is the product's inner loop.  It calls the same numba kernels as the
+step objects (:class:`~piezoctl.controllers.composite.CompositeController`,
+:class:`~piezoctl.models.stage.VirtualStage`), so a simulation and a
+sample-by-sample session compute the same numbers; compiling the loop as a
+whole removes the Python call overhead (about 0.2 µs a step instead of
+12 µs for pure-Python floats).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from piezoctl.controllers.law import composite_step
+from piezoctl.models.stage import P_DT, stage_apply, stage_measure
+
+#: Position magnitude (sensor V) beyond which a run is declared diverged.
+DIVERGED_V = 1.0e3
+
+
+@njit(cache=True)
+def closed_loop(sp, weights, thresholds, xv, play, noise,
+                cp, cs, mem, table, xd, dxd, ddxd, phase,
+                x_out, u_out, ua_out, parts_out):
+    """Run the closed loop over ``xd.size`` samples.
+
+    Writes the ADC reading ``x_out[k]`` (V), the controller output
+    ``u_out[k]`` (V), the voltage that reached the amplifier ``ua_out[k]`` (V)
+    and the controller parts ``parts_out[:, k]``.  Returns the number of
+    samples completed; fewer than ``xd.size`` means the run diverged (a
+    non-finite u or a position beyond :data:`DIVERGED_V`).
+    """
+    dt = sp[P_DT]
+    parts = np.zeros(parts_out.shape[0])
+    for k in range(xd.size):
+        y = stage_measure(sp, xv, noise[k])
+        u = composite_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+        if not np.isfinite(u) or abs(xv[0]) > DIVERGED_V:
+            return k
+        ua = stage_apply(sp, xv, play, weights, thresholds, u, k * dt)
+        x_out[k] = y
+        u_out[k] = u
+        ua_out[k] = ua
+        for j in range(parts.size):
+            parts_out[j, k] = parts[j]
+    return xd.size

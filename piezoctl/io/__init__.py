@@ -1,0 +1,1 @@
+"""Files: HDF5 traces, hysteresis tables, run folders."""

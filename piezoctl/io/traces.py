@@ -1,0 +1,124 @@
+"""HDF5 trace files: one group per run under ``/runs/``.
+
+Layout of ``traces.h5``::
+
+    /                      attrs: piezoctl_version, created_utc, config_yaml, kind
+    /runs/<name>/          attrs: controller, omega_rad_s, metrics (mae_um, ...), ...
+    /runs/<name>/t         1-D, s, a dimension scale
+    /runs/<name>/x_d, x, e 1-D, um, t attached as dimension 0
+    /runs/<name>/u, ...    1-D, V (and u1, u2, u3, d_hat, f_hat where present)
+
+Every dataset carries a ``units`` attribute and is written with gzip and
+shuffle, so MATLAB's ``h5read`` and xarray (h5netcdf) open it directly.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import h5py
+import numpy as np
+
+from piezoctl import __version__
+from piezoctl.errors import DataError
+
+LONG_NAMES = {
+    "t": "time", "x_d": "reference position", "x": "measured position", "e": "tracking error x - x_d",
+    "u": "controller output (amplifier input)", "u_applied": "amplifier input after DAC and clamp",
+    "u1": "observer-based state feedback (eq 19)", "u2": "static-hysteresis feedforward (eq 20)",
+    "u3": "repetitive learning (eq 21)", "d_hat": "drift estimate (eq 22)",
+    "f_hat": "learnt periodic uncertainty (eq 34)",
+}
+
+
+def _attr(value):
+    """HDF5-friendly attribute value (no None, strings as str)."""
+    if value is None:
+        return "none"
+    if isinstance(value, (bool, np.bool_)):
+        return int(value)
+    return value
+
+
+def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarray],
+                    units: Mapping[str, str], attrs: Mapping[str, object]) -> h5py.Group:
+    """Write one run as a group of 1-D datasets with ``t`` as dimension scale.
+
+    Parameters
+    ----------
+    parent : h5py.Group
+        Where to create the group (``/runs``).
+    name : str
+        Group name.
+    traces : mapping of str to ndarray, each shape (K,)
+        Must contain ``t`` (s).
+    units : mapping of str to str
+        Unit of each trace.
+    attrs : mapping
+        Group attributes.
+    """
+    g = parent.create_group(name)
+    for k, v in attrs.items():
+        g.attrs[k] = _attr(v)
+    opts = dict(compression="gzip", compression_opts=4, shuffle=True)
+    t = g.create_dataset("t", data=np.asarray(traces["t"], dtype=np.float64), **opts)
+    t.attrs["units"] = units["t"]
+    t.attrs["long_name"] = LONG_NAMES["t"]
+    t.make_scale("t")
+    for key, data in traces.items():
+        if key == "t":
+            continue
+        arr = np.asarray(data, dtype=np.float64)
+        if arr.shape != t.shape:
+            raise DataError(f"trace {key} has shape {arr.shape}, t has {t.shape}")
+        ds = g.create_dataset(key, data=arr, **opts)
+        ds.attrs["units"] = units[key]
+        ds.attrs["long_name"] = LONG_NAMES.get(key, key)
+        ds.dims[0].attach_scale(t)
+    return g
+
+
+def write_traces(path: Path, runs: Iterable[tuple[str, Mapping, Mapping, Mapping]], *,
+                 config_yaml: str, kind: str) -> None:
+    """Write a whole ``traces.h5``.
+
+    Parameters
+    ----------
+    path : Path
+        File to create (must not exist).
+    runs : iterable of (name, traces, units, attrs)
+        One entry per run, see :func:`write_run_group`.
+    config_yaml : str
+        The resolved config, stored as the root attribute ``config_yaml``.
+    kind : str
+        What produced the file (``simulate``, ``compare``, ...).
+    """
+    with h5py.File(path, "w-") as f:
+        f.attrs["piezoctl_version"] = __version__
+        f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        f.attrs["config_yaml"] = config_yaml
+        f.attrs["kind"] = kind
+        grp = f.create_group("runs")
+        for name, traces, units, attrs in runs:
+            write_run_group(grp, name, traces, units, attrs)
+
+
+def read_run(path: Path, name: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """Read one run's traces and attributes (the only run if ``name`` is None)."""
+    try:
+        with h5py.File(path, "r") as f:
+            runs = f.get("runs")
+            if runs is None or not len(runs):
+                raise DataError(f"{path}: no runs under /runs")
+            if name is None:
+                if len(runs) != 1:
+                    raise DataError(f"{path}: holds {len(runs)} runs; name one of {', '.join(runs)}")
+                name = next(iter(runs))
+            if name not in runs:
+                raise DataError(f"{path}: no run {name!r}; allowed: {', '.join(runs)}")
+            g = runs[name]
+            return {k: g[k][()] for k in g}, dict(g.attrs)
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read HDF5 traces ({exc})") from None
