@@ -67,10 +67,9 @@ def _fail(exc: PiezoctlError) -> None:
 
 
 def _load(config: Path | None):
-    from piezoctl.config import dump_config, load_config
-    from piezoctl.config.schema import Config
+    from piezoctl.config import Config, default_gains, dump_config, load_config
 
-    cfg = Config() if config is None else load_config(config)
+    cfg = Config(gains=default_gains()) if config is None else load_config(config)
     return cfg, dump_config(cfg)
 
 
