@@ -1,0 +1,138 @@
+"""Closed-loop tracking on the virtual stage: the paper's ordering and the expected MAE."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from piezoctl.controllers import make_controller
+from piezoctl.errors import ConfigError, LimitError
+from piezoctl.experiment.simulate import run_closed_loop, run_tracking
+from piezoctl.models.stage import VirtualStage, build_stage_physics
+from piezoctl.reference import PeriodicReference
+
+OMEGAS = (10.0, 30.0, 50.0)
+# MAE over the whole 5-s run with sensor noise, µm: what a prototype measured on this
+# virtual stage (EMK 2.9/3.7/4.7, observer 0.05/0.17/0.37, proposed 0.04/0.07/0.12).
+EXPECTED = {
+    "emk": (2.9, 3.7, 4.7),
+    "observer": (0.05, 0.17, 0.37),
+    "proposed": (0.04, 0.07, 0.12),
+}
+
+
+@pytest.fixture(scope="module")
+def table(paper_cfg, paper_cal):
+    runs = {}
+    for c in EXPECTED:
+        for w in OMEGAS:
+            runs[c, w] = run_tracking(paper_cfg, c, w, paper_cal.hysteresis)
+    return runs
+
+
+@pytest.mark.parametrize("controller", list(EXPECTED))
+def test_mae_in_expected_range(table, controller):
+    for w, expected in zip(OMEGAS, EXPECTED[controller]):
+        mae = table[controller, w].metrics.mae_um
+        assert expected / 1.35 < mae < expected * 1.35, (controller, w, mae)
+
+
+def test_paper_ordering_at_every_omega(table):
+    for w in OMEGAS:
+        m = {c: table[c, w].metrics.mae_um for c in EXPECTED}
+        assert m["proposed"] < m["observer"] < m["emk"], (w, m)
+
+
+def test_observer_over_proposed_ratio_grows_with_omega(table):
+    ratios = [table["observer", w].metrics.mae_um / table["proposed", w].metrics.mae_um for w in OMEGAS]
+    assert ratios[0] < ratios[1] < ratios[2], ratios
+
+
+def test_u_stays_inside_amplifier_range(table, paper_cfg):
+    lo, hi = paper_cfg.stage.amplifier_input_v
+    for r in table.values():
+        assert lo < r.metrics.u_min_v and r.metrics.u_max_v < hi
+
+
+def test_parts_sum_to_u(table):
+    r = table["proposed", 30.0]
+    np.testing.assert_allclose(r.traces["u1"] + r.traces["u2"] + r.traces["u3"], r.traces["u"], atol=1e-12)
+    assert set(table["emk", 10.0].traces) >= {"t", "x_d", "x", "e", "u", "u1", "u2"}
+    assert "d_hat" not in table["emk", 10.0].traces and "u3" not in table["observer", 10.0].traces
+
+
+def test_observer_estimates_the_drift(paper_cfg):
+    # With the plant equal to the nominal model, no hysteresis and no noise, the only
+    # disturbance is the drift, and eq (26) says d̃ decays like exp(-k1 t): after 1 s
+    # (530 time constants) d̂ equals d(t) = 1e5 + 3e3 sin(0.001 t), up to a periodic part:
+    # the zero-order hold delays u by half a sample, which the observer sees as a
+    # disturbance of amplitude a2 · (ω trip/2) · ΔT/2 ≈ 1.2e3 V/s² at 10 rad/s.
+    stage = dataclasses.replace(
+        paper_cfg.stage, model=paper_cfg.model, noise_v=0.0, adc_bits=0, dac_bits=0,
+        hysteresis=dataclasses.replace(paper_cfg.stage.hysteresis, loop_width_frac=0.0))
+    cfg = dataclasses.replace(paper_cfg, stage=stage)
+    r = run_tracking(cfg, "observer", 10.0, None, duration_s=2.0)
+    t, d_hat = r.traces["t"], r.traces["d_hat"]
+    last = t >= t[-1] - 2 * np.pi / 10.0
+    assert np.mean(d_hat[last]) == pytest.approx(np.mean(1e5 + 3e3 * np.sin(1e-3 * t[last])), rel=2e-3)
+    ripple = 5.19e5 * (10.0 * 4.5) * 1e-4 / 2
+    assert np.ptp(d_hat[last]) / 2 == pytest.approx(ripple, rel=0.1)
+
+
+def test_learning_reduces_error_period_by_period(table):
+    r = table["proposed", 50.0]
+    e = np.abs(r.traces["e"])
+    n = int(round(2 * np.pi / 50.0 / 1e-4))
+    per_period = [e[i * n:(i + 1) * n].mean() for i in range(e.size // n)]
+    assert per_period[-1] < per_period[1] / 5
+
+
+def test_mae_is_mean_abs_error(table):
+    r = table["observer", 30.0]
+    assert r.metrics.mae_um == pytest.approx(np.mean(np.abs(r.traces["x"] - r.traces["x_d"])), rel=1e-12)
+
+
+def test_literal_kp_runs_away(paper_cfg, paper_cal):
+    lit = dataclasses.replace(paper_cfg.gains["proposed"], learning_law="literal")
+    cfg = dataclasses.replace(paper_cfg, gains={**paper_cfg.gains, "proposed": lit})
+    r = run_tracking(cfg, "proposed", 30.0, paper_cal.hysteresis, duration_s=2.0)
+    ok = run_tracking(paper_cfg, "proposed", 30.0, paper_cal.hysteresis, duration_s=2.0)
+    # The command swings far beyond the amplifier's input range: only the clamp holds the stage.
+    assert r.metrics.u_max_v - r.metrics.u_min_v > 100.0
+    assert r.metrics.mae_last_period_um > 3 * ok.metrics.mae_last_period_um
+
+
+def test_step_objects_reproduce_the_fused_loop(paper_cfg, paper_cal):
+    # The same controller and stage objects sample by sample (as a hardware session
+    # drives them) give exactly the fused loop's numbers.
+    ref = PeriodicReference.from_config(paper_cfg.reference, 30.0)
+    rs = ref.sample(3000, paper_cfg.dt_s)
+    phys = build_stage_physics(paper_cfg.stage, paper_cfg.dt_s)
+    ctrl = make_controller(paper_cfg.gains["proposed"], paper_cfg.model, paper_cfg.dt_s, ref.period_s,
+                           paper_cal.hysteresis)
+    x_fused, u_fused, *_ = run_closed_loop(VirtualStage(phys, seed=4), ctrl, rs)
+    ctrl.reset()
+    stage = VirtualStage(phys, seed=4)
+    x_step, u_step = [], []
+    for k in range(rs.x_d.size):
+        x = stage.read_v()
+        u = ctrl.step(x, rs.x_d[k], rs.dx_d[k], rs.ddx_d[k], rs.phase_rad[k])
+        stage.write_v(u)
+        x_step.append(x)
+        u_step.append(u)
+    np.testing.assert_array_equal(x_fused, x_step)
+    np.testing.assert_array_equal(u_fused, u_step)
+
+
+def test_reference_outside_travel_refused(paper_cfg, paper_cal):
+    ref = dataclasses.replace(paper_cfg.reference, offset_um=20.0)  # 20..110 µm, travel 0..100
+    with pytest.raises(LimitError, match="outside stage travel"):
+        run_tracking(dataclasses.replace(paper_cfg, reference=ref), "emk", 10.0, paper_cal.hysteresis)
+
+
+def test_unknown_controller_refused(paper_cfg):
+    cfg = dataclasses.replace(paper_cfg, gains={"emk": paper_cfg.gains["emk"]})
+    with pytest.raises(ConfigError, match="no gain set"):
+        run_tracking(cfg, "proposed", 10.0, None)
