@@ -24,6 +24,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain one-line usage errors, also in logs and CI
 )
 
 
@@ -44,6 +45,17 @@ OutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", help="Run folder to create (new or empty). Default: runs/<time>-<config>-..."),
 ]
+
+
+def _bounded(name: str, unit: str, lo: float, hi: float):
+    """Option callback refusing values outside [lo, hi], naming the value, the limits and the unit."""
+
+    def check(value: float | None) -> float | None:
+        if value is not None and not (lo <= value <= hi):
+            raise typer.BadParameter(f"{name} = {value:g} {unit} outside {lo:g} {unit} <= {name} <= {hi:g} {unit}")
+        return value
+
+    return check
 
 
 def _version(value: bool) -> None:
@@ -106,10 +118,12 @@ def calibrate(
 def simulate(
     config: ConfigArg = None,
     controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")] = ControllerName.proposed,
-    omega: Annotated[Optional[float], typer.Option("--omega", "-w", min=1e-3, max=1e4,
-                                                   help="Reference angular velocity, rad/s. Default: the config's first.")] = None,
-    duration: Annotated[Optional[float], typer.Option("--duration", "-d", min=1e-3, max=3600.0,
-                                                      help="Run length, s. Default: the config's.")] = None,
+    omega: Annotated[Optional[float], typer.Option(
+        "--omega", "-w", callback=_bounded("omega", "rad/s", 1e-3, 1e4),
+        help="Reference angular velocity, rad/s (0.001..10000). Default: the config's first.")] = None,
+    duration: Annotated[Optional[float], typer.Option(
+        "--duration", "-d", callback=_bounded("duration", "s", 1e-3, 3600.0),
+        help="Run length, s (0.001..3600). Default: the config's.")] = None,
     hysteresis: Annotated[Optional[Path], typer.Option("--hysteresis", exists=True, dir_okay=False,
                                                        help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
     out: OutOpt = None,

@@ -1,0 +1,30 @@
+# piezoctl — developer tasks.  `make install demo` then `make test` on a fresh machine.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+export OPENBLAS_NUM_THREADS := 1
+
+.PHONY: install demo test bench clean
+
+$(BIN)/piezoctl: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test,bench]'
+	touch $@
+
+install: $(BIN)/piezoctl
+
+# The main job on the embedded virtual stage: calibrate, then track with the proposed controller.
+demo: install
+	$(BIN)/piezoctl calibrate
+	$(BIN)/piezoctl simulate --controller proposed --omega 30
+
+test: install
+	$(BIN)/python -m pytest
+
+bench: install
+	$(BIN)/python benchmarks/bench_inner_loop.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache
+	find . -name __pycache__ -prune -exec rm -rf {} +
