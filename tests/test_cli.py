@@ -138,3 +138,13 @@ def test_reference_outside_travel_is_one_line(tmp_path):
     cfg.write_text("reference: {trip_um: 90, offset_um: 30}\n")
     r = invoke("simulate", cfg, "-c", "emk", "-w", 10, "--out", tmp_path / "x")
     assert r.exit_code == 2 and "travel" in r.output and "Traceback" not in r.output
+
+
+def test_xarray_opens_traces(sim_run):
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("h5netcdf")
+    out, _ = sim_run
+    with xr.open_dataset(out / "traces.h5", group="runs/proposed_w30", engine="h5netcdf") as ds:
+        assert ds["x"].dims == ("t",) and ds["x"].attrs["units"] == "um"
+        assert float(ds["t"][-1]) == pytest.approx(2.0 - 1e-4)
+        assert float(abs(ds.x - ds.x_d).mean()) == pytest.approx(ds.attrs["mae_um"], rel=1e-12)

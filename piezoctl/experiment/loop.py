@@ -4,8 +4,8 @@ This is the product's inner loop.  It calls the same numba kernels as the
 step objects (:class:`~piezoctl.controllers.composite.CompositeController`,
 :class:`~piezoctl.models.stage.VirtualStage`), so a simulation and a
 sample-by-sample session compute the same numbers; compiling the loop as a
-whole removes the Python call overhead (about 0.2 µs a step instead of
-12 µs for pure-Python floats).
+whole removes the Python call overhead: `make bench` measures about 0.12 µs a
+step for the loop, against 0.65 µs for one call of the step object alone.
 """
 
 from __future__ import annotations
