@@ -129,3 +129,47 @@ def test_literal_stability_bound_near_12000():
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
     assert 11_000 < lo < 15_000  # the prototype measured ≈ 12 000
+
+
+def test_q_filter_taps_are_zero_phase_with_unit_dc_gain():
+    from piezoctl.controllers.composite import q_filter_taps
+
+    q = q_filter_taps(500.0, DT)
+    assert q.size == 2 * 20 + 1
+    np.testing.assert_allclose(q, q[::-1], atol=1e-15)  # symmetric: zero phase
+    assert q.sum() == pytest.approx(1.0, abs=1e-12)
+    assert q_filter_taps(0.0, DT).size == 0
+
+
+def test_q_filtered_memory_by_hand():
+    from piezoctl.controllers.composite import q_filter_taps
+
+    fc = 3000.0  # m = ceil(fs / fc) = 4 taps each side
+    q = q_filter_taps(fc, DT)
+    m = q.size // 2
+    n_per = 20.5
+    g = GainSet("proposed", 90.0, 4130.0, k1=530.0, kp=6000.0, kq=19.0, rho=1e9, q_filter_hz=fc)
+    c = make_controller(g, MODEL, DT, period_s=n_per * DT)
+    kp = 6000.0 * DT
+    rng = np.random.default_rng(2)
+    f_hat, r = [], []
+    for k in range(80):
+        c.step(0.1 + 0.01 * rng.normal(), 0.0, 0.0, 0.0, 0.0)
+        f_hat.append(c.parts[4])
+        r.append(c.parts[5])
+    f_hat = np.array(f_hat)
+
+    def at(pos):  # f̂ at a fractional sample index, 0 before the start
+        return np.interp(pos, np.arange(f_hat.size), f_hat, left=0.0)
+
+    for k in range(21, 80):
+        filtered = sum(q[m + j] * at(k - n_per + j) for j in range(-m, m + 1))
+        assert f_hat[k] == pytest.approx(filtered - kp * r[k], rel=1e-10, abs=1e-12)
+
+
+def test_q_filter_longer_than_period_refused():
+    from piezoctl.errors import ConfigError
+
+    g = GainSet("proposed", 90.0, 4130.0, k1=530.0, kp=6000.0, kq=19.0, q_filter_hz=100.0)
+    with pytest.raises(ConfigError, match="q_filter_hz"):
+        make_controller(g, MODEL, DT, period_s=50 * DT)

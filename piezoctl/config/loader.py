@@ -51,7 +51,7 @@ MODEL_KEYS = ("a1", "a2", "b")
 GAIN_KEYS = {
     "emk": ("lambda", "alpha"),
     "observer": ("lambda", "alpha", "k1"),
-    "proposed": ("lambda", "alpha", "k1", "kp", "kq", "rho", "learning_law"),
+    "proposed": ("lambda", "alpha", "k1", "kp", "kq", "rho", "learning_law", "q_filter_hz"),
 }
 GAIN_REQUIRED = {
     "emk": ("lambda", "alpha"),
@@ -254,6 +254,7 @@ def _gain_set(gains: Section, name: str, base_dir: Path) -> GainSet:
         kq=entry.number("kq", default.kq, NON_NEGATIVE),
         rho=entry.number("rho", default.rho, POSITIVE),
         learning_law=entry.choice("learning_law", default.learning_law, LEARNING_LAWS),
+        q_filter_hz=entry.number("q_filter_hz", default.q_filter_hz, NON_NEGATIVE),
         source=source,
     )
 

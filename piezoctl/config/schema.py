@@ -75,6 +75,10 @@ class GainSet:
         any ρ ≥ 1e4 behaves the same over 5 s), sensor V/s.
     learning_law : str
         ``'continuous'`` or ``'literal'``, see ``kp``.
+    q_filter_hz : float
+        Cut-off (Hz) of a zero-phase low-pass Q-filter applied to the
+        learning memory before it is reused, ``f̂_k = Sat_ρ(Q[f̂](t_k - T)) - ...``;
+        0 (default) is the paper's law without a filter.
     source : str or None
         File the gain set was read from.
     """
@@ -87,6 +91,7 @@ class GainSet:
     kq: float = 0.0
     rho: float = 1.0e5
     learning_law: str = "continuous"
+    q_filter_hz: float = 0.0
     source: str | None = None
 
 

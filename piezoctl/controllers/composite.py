@@ -10,10 +10,11 @@ gains are active.
 from __future__ import annotations
 
 import numpy as np
+from scipy.signal import firwin
 
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.law import (
-    C_A1, C_A2, C_ALPHA, C_B, C_DT, C_K1, C_KAPPA, C_KP, C_KQ, C_LAM, C_N, C_RHO,
+    C_A1, C_A2, C_ALPHA, C_B, C_DT, C_K1, C_KAPPA, C_KP, C_KQ, C_LAM, C_N, C_QM, C_RHO,
     N_CTRL_PARAMS, N_CTRL_STATE, PARTS, composite_step, memory_length,
 )
 from piezoctl.errors import ConfigError
@@ -66,7 +67,8 @@ class CompositeController:
         self.period_s = float(period_s)
         self.feedforward = ff
         learning = gains.controller == "proposed"
-        p = np.zeros(N_CTRL_PARAMS)
+        taps = q_filter_taps(gains.q_filter_hz, dt_s) if learning else np.zeros(0)
+        p = np.zeros(N_CTRL_PARAMS + taps.size)
         p[C_A1], p[C_A2], p[C_B] = model.a1, model.a2, model.b
         p[C_ALPHA], p[C_LAM] = gains.alpha, gains.lam
         p[C_K1] = gains.k1 if gains.controller != "emk" else 0.0
@@ -76,6 +78,12 @@ class CompositeController:
         p[C_DT] = dt_s
         p[C_N] = period_s / dt_s if learning else 0.0
         p[C_KAPPA] = ff.kappa
+        if learning and taps.size // 2 >= self.period_s / dt_s - 1:
+            raise ConfigError(
+                f"q_filter_hz = {gains.q_filter_hz:g} Hz reaches {taps.size // 2} samples, more than the "
+                f"reference period of {self.period_s / dt_s:.1f} samples; allowed: a higher cut-off")
+        p[C_QM] = taps.size // 2
+        p[N_CTRL_PARAMS:] = taps
         self.params = p
         self.table = np.ascontiguousarray(ff.h1_v, dtype=float)
         self.part_names = {
@@ -94,7 +102,7 @@ class CompositeController:
     def reset(self) -> None:
         """Clear the observer, the learning memory and the derivative history."""
         self.state = np.zeros(N_CTRL_STATE)
-        self.memory = np.zeros(memory_length(self.params[C_N]))
+        self.memory = np.zeros(memory_length(self.params[C_N], int(self.params[C_QM])))
         self.parts[:] = 0.0
 
     def step(self, x_v: float, x_d_v: float, dx_d_v_s: float, ddx_d_v_s2: float, phase_rad: float) -> float:
@@ -117,6 +125,30 @@ class CompositeController:
         return float(composite_step(self.params, self.state, self.memory, self.table,
                                     float(x_v), float(x_d_v), float(dx_d_v_s), float(ddx_d_v_s2),
                                     float(phase_rad), self.parts))
+
+
+def q_filter_taps(cutoff_hz: float, dt_s: float) -> np.ndarray:
+    """Taps of the zero-phase Q-filter: a Hann-windowed sinc low-pass, unit DC gain.
+
+    Parameters
+    ----------
+    cutoff_hz : float
+        -6 dB cut-off, Hz; 0 means no filter (no taps).
+    dt_s : float
+        Sampling period, s.
+
+    Returns
+    -------
+    ndarray, shape (2m+1,)
+        Symmetric taps, m = ceil(fs / cutoff) (two cut-off periods each side).
+    """
+    if cutoff_hz == 0.0:
+        return np.zeros(0)
+    nyquist = 0.5 / dt_s
+    if not 0.0 < cutoff_hz < nyquist:
+        raise ConfigError(f"q_filter_hz = {cutoff_hz:g} Hz outside 0 Hz < q_filter_hz < {nyquist:g} Hz (Nyquist)")
+    m = int(np.ceil(1.0 / (cutoff_hz * dt_s)))
+    return firwin(2 * m + 1, cutoff_hz, window="hann", fs=1.0 / dt_s)
 
 
 def make_controller(

@@ -24,6 +24,10 @@ controller cannot evaluate on measured signals):
   during the first period.  The memory delays by exactly one reference period
   T = N ΔT with N non-integer, by linear interpolation between the two stored
   samples around t_k - T.
+* optional Q-filter (not in the paper): the delayed memory passes a symmetric
+  FIR, ``Q[f̂](t_k - T) = Σ_j q_j f̂(t_k - T + j ΔT)``, j = -m..m.  It is
+  zero-phase because the whole previous period is stored: the taps with j > 0
+  reach samples after t_k - T, which are still in the past.
 """
 
 from __future__ import annotations
@@ -33,9 +37,9 @@ from numba import njit
 
 from piezoctl.models.static import phase_lookup
 
-# Parameter vector layout.
-C_A1, C_A2, C_B, C_ALPHA, C_LAM, C_K1, C_KQ, C_KP, C_RHO, C_DT, C_N, C_KAPPA = range(12)
-N_CTRL_PARAMS = 12
+# Parameter vector layout: scalars, then the 2m+1 Q-filter taps (m = p[C_QM]).
+C_A1, C_A2, C_B, C_ALPHA, C_LAM, C_K1, C_KQ, C_KP, C_RHO, C_DT, C_N, C_KAPPA, C_QM = range(13)
+N_CTRL_PARAMS = 13
 # State vector layout.
 S_XPREV, S_Z, S_K = range(3)
 N_CTRL_STATE = 3
@@ -44,9 +48,22 @@ PARTS = ("u1", "u2", "u3", "d_hat", "f_hat", "r")
 I_U1, I_U2, I_U3, I_DHAT, I_FHAT, I_R = range(6)
 
 
-def memory_length(period_samples: float) -> int:
-    """Ring-buffer length that holds one period plus the interpolation neighbour."""
-    return int(np.floor(period_samples)) + 2 if period_samples > 0 else 1
+def memory_length(period_samples: float, q_half_width: int = 0) -> int:
+    """Ring-buffer length: one period, the Q-filter's reach back and the interpolation neighbour."""
+    return int(np.floor(period_samples)) + q_half_width + 3 if period_samples > 0 else 1
+
+
+@njit(cache=True, inline="always")
+def delayed(mem, pos):
+    """f̂ at the fractional sample index ``pos`` (< current k), interpolated linearly.
+
+    Indices before 0 were never written and read as 0 (the buffer is longer
+    than the reach back, so they map to unwritten slots).
+    """
+    i0 = int(np.floor(pos))
+    frac = pos - i0
+    m = mem.size
+    return (1.0 - frac) * mem[i0 % m] + frac * mem[(i0 + 1) % m]
 
 
 @njit(cache=True)
@@ -55,12 +72,13 @@ def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
 
     Parameters
     ----------
-    p : ndarray, shape (N_CTRL_PARAMS,)
-        Model, gains, ΔT, period in samples N (0: no learning) and κ = Ain/Aout.
+    p : ndarray, shape (N_CTRL_PARAMS + 2m + 1,)
+        Model, gains, ΔT, period in samples N (0: no learning), κ = Ain/Aout,
+        the Q-filter half-width m (0: no filter) and its taps.
     s : ndarray, shape (N_CTRL_STATE,)
         State: previous x (V), observer z (V/s^2), sample index k.  Updated.
     mem : ndarray, shape (L,)
-        Ring buffer of f̂ (sensor V/s), L = floor(N) + 2.  Updated.
+        Ring buffer of f̂ (sensor V/s), L = :func:`memory_length`.  Updated.
     table : ndarray, shape (M,)
         h1 over one period of the phase, sensor V.
     x : float
@@ -88,10 +106,13 @@ def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
         if k <= nper:
             f_hat = -kp * (k / nper) * r
         else:
-            n0 = int(np.floor(nper))
-            frac = nper - n0
-            m = mem.size
-            f_del = (1.0 - frac) * mem[(k - n0) % m] + frac * mem[(k - n0 - 1) % m]
+            qm = int(p[C_QM])
+            if qm == 0:
+                f_del = delayed(mem, k - nper)
+            else:
+                f_del = 0.0
+                for j in range(-qm, qm + 1):
+                    f_del += p[N_CTRL_PARAMS + qm + j] * delayed(mem, k - nper + j)
             rho = p[C_RHO]
             if f_del > rho:
                 f_del = rho
