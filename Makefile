@@ -4,7 +4,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 export OPENBLAS_NUM_THREADS := 1
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench soak clean
 
 $(BIN)/piezoctl: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -24,6 +24,10 @@ test: install
 
 bench: install
 	$(BIN)/python benchmarks/bench_inner_loop.py
+
+# Long-run behaviour of the learning law (10 simulated minutes at 50 rad/s, with and without the Q-filter).
+soak: install
+	$(BIN)/python benchmarks/soak.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
