@@ -30,7 +30,8 @@ from scipy.signal import lfilter
 from piezoctl.config.schema import Config
 from piezoctl.errors import DataError, SimulationError
 from piezoctl.io.hysteresis_file import load_hysteresis, save_hysteresis
-from piezoctl.models.stage import VirtualStage, build_stage_physics
+from piezoctl.devices.base import Device
+from piezoctl.devices.sim import make_sim
 from piezoctl.models.static import StaticHysteresis
 from piezoctl.reference import SHAPES, TWO_PI
 from piezoctl.units import UM_PER_V, um_to_v
@@ -107,14 +108,17 @@ def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int
     return uniform_filter1d(acc / count, SMOOTH_POINTS, mode="wrap")
 
 
-def calibrate(cfg: Config) -> CalibrationResult:
-    """Calibrate the static hysteresis of eq (5)-(6) on the virtual stage.
+def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
+    """Calibrate the static hysteresis of eq (5)-(6) on a device.
 
     Parameters
     ----------
     cfg : Config
         Uses ``dt_s``, ``model`` (first guess of the gain), ``reference``
         (shape and trip), ``stage`` and ``calibration``.
+    device : Device, optional
+        Where to run the open-loop loops; default: the virtual stage of
+        ``cfg.stage`` (with its drift only if ``calibration.include_drift``).
 
     Returns
     -------
@@ -125,7 +129,8 @@ def calibrate(cfg: Config) -> CalibrationResult:
     w = cal.omega_rad_s
     shape = SHAPES[cfg.reference.shape]
     lo, trip = um_to_v(cfg.reference.offset_um), um_to_v(cfg.reference.trip_um)
-    physics = build_stage_physics(cfg.stage, dt, drift=cal.include_drift, noise=True)
+    if device is None:
+        device = make_sim(cfg, drift=cal.include_drift)
     m = int(round(TWO_PI / (w * dt)))
     n = int(np.ceil(cal.periods * TWO_PI / (w * dt)))
     grid = np.arange(m) * (TWO_PI / m)
@@ -135,8 +140,11 @@ def calibrate(cfg: Config) -> CalibrationResult:
     u_lo, u_span = lo / g, trip / g
     tol = um_to_v(cal.tolerance_um)
     for it in range(1, MAX_ITERATIONS + 1):
-        stage = VirtualStage(physics, seed=cfg.stage.seed)
-        y, _ = stage.run_open_loop(u_lo + u_span * s_t)
+        device.open()
+        try:
+            y, _ = device.run_open_loop(u_lo + u_span * s_t)
+        finally:
+            device.close()
         y_loop = _phase_average(y, w, dt, TWO_PI / w, m)
         y_min, y_max = float(y_loop.min()), float(y_loop.max())
         if abs(y_min - lo) <= tol and abs(y_max - (lo + trip)) <= tol:
@@ -159,7 +167,7 @@ def calibrate(cfg: Config) -> CalibrationResult:
     h1 = y_loop - (a_out / a_in) * u_loop
     table = StaticHysteresis(
         h1_v=h1, a_in_v=a_in, a_out_v=a_out,
-        meta={"omega_rad_s": w, "trip_um": cfg.reference.trip_um, "offset_um": cfg.reference.offset_um,
+        meta={"device": device.identity, "omega_rad_s": w, "trip_um": cfg.reference.trip_um, "offset_um": cfg.reference.offset_um,
               "shape": cfg.reference.shape, "dt_s": dt, "u_lo_v": u_lo, "u_span_v": u_span},
     )
     table.meta["key"] = calibration_key(cfg)
