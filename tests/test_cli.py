@@ -26,7 +26,7 @@ def invoke(*args):
 def test_version_and_help():
     r = invoke("--version")
     assert r.exit_code == 0 and __version__ in r.output
-    for cmd in ("calibrate", "simulate"):
+    for cmd in ("calibrate", "simulate", "check"):
         r = invoke(cmd, "--help")
         assert r.exit_code == 0 and "Usage" in r.output
 

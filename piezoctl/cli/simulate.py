@@ -1,0 +1,85 @@
+"""``calibrate`` and ``simulate``: experiments on the virtual stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
+from piezoctl.cli.check import format_radius
+from piezoctl.errors import PiezoctlError
+
+
+@app.command()
+def calibrate(
+    config: ConfigArg = None,
+    out: OutOpt = None,
+) -> None:
+    """Calibrate the static hysteresis (eq 5-7) with a 1 rad/s open-loop loop; writes hysteresis.h5."""
+    from piezoctl.experiment.calibrate import calibrate as run_calibration
+    from piezoctl.io.hysteresis_file import save_hysteresis
+    from piezoctl.io.rundir import default_run_dir, staged_run_dir
+
+    try:
+        cfg, text = load(config)
+        result = run_calibration(cfg)
+        folder = out or default_run_dir(cfg.source, "calibrate")
+        with staged_run_dir(folder) as tmp:
+            (tmp / "config.yaml").write_text(text)
+            save_hysteresis(tmp / "hysteresis.h5", result.hysteresis, result.u_loop_v, result.y_loop_v)
+    except PiezoctlError as exc:
+        fail(exc)
+    h = result.hysteresis
+    typer.echo(f"A_in = {h.a_in_v:.4f} V, A_out = {h.a_out_v * 10:.4f} µm ({h.a_out_v:.4f} V), "
+               f"|A_out/A_in| = {h.a_out_v / h.a_in_v:.4f} (b/a2 = {cfg.model.static_gain:.4f})")
+    typer.echo(f"loop width = {100 * result.loop_width_frac:.1f} % of the output range; "
+               f"input {result.u_lo_v:.3f}..{result.u_lo_v + result.u_span_v:.3f} V "
+               f"({result.iterations} iterations)")
+    typer.echo(f"model (8) vs stage loop: max error {result.model_error_um:.3f} µm")
+    typer.echo(f"wrote {folder / 'hysteresis.h5'}")
+
+
+@app.command()
+def simulate(
+    config: ConfigArg = None,
+    controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")] = ControllerName.proposed,
+    omega: Annotated[Optional[float], typer.Option(
+        "--omega", "-w", callback=bounded("omega", "rad/s", 1e-3, 1e4),
+        help="Reference angular velocity, rad/s (0.001..10000). Default: the config's first.")] = None,
+    duration: Annotated[Optional[float], typer.Option(
+        "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
+        help="Run length, s (0.001..3600). Default: the config's.")] = None,
+    hysteresis: Annotated[Optional[Path], typer.Option("--hysteresis", exists=True, dir_okay=False,
+                                                       help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
+    out: OutOpt = None,
+) -> None:
+    """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
+    from piezoctl.experiment.calibrate import load_or_calibrate
+    from piezoctl.experiment.check import check_gain_set
+    from piezoctl.experiment.output import write_tracking_folder
+    from piezoctl.experiment.simulate import run_tracking
+    from piezoctl.io.rundir import default_run_dir
+
+    try:
+        cfg, text = load(config)
+        gc = check_gain_set(cfg, controller.value)
+        if not gc.ok:
+            typer.echo(f"warning: {controller.value} is unstable at ΔT = {cfg.dt_s:g} s: spectral radius "
+                       f"{format_radius(gc.spectral_radius)} on the nominal model, "
+                       f"{format_radius(gc.spectral_radius_true_plant)} on the stage's plant; "
+                       "running anyway (see `piezoctl check`)", err=True)
+        w = cfg.reference.omega_rad_s[0] if omega is None else omega
+        table, origin = load_or_calibrate(cfg, hysteresis)
+        result = run_tracking(cfg, controller.value, w, table, duration)
+        folder = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
+        write_tracking_folder(folder, text, [result], kind="simulate", hysteresis=table,
+                              extra_attrs={"feedforward": origin})
+    except PiezoctlError as exc:
+        fail(exc)
+    m = result.metrics
+    typer.echo(f"{controller.value} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
+               f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "
+               f"max |e| {m.max_abs_e_um:.3f} µm), u in {m.u_min_v:.2f}..{m.u_max_v:.2f} V")
+    typer.echo(f"wrote {folder}")
