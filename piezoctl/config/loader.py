@@ -58,7 +58,7 @@ GAIN_REQUIRED = {
     "observer": ("lambda", "alpha", "k1"),
     "proposed": ("lambda", "alpha", "k1", "kp", "kq"),
 }
-REFERENCE_KEYS = ("shape", "trip_um", "offset_um", "omega_rad_s", "duration_s")
+REFERENCE_KEYS = ("shape", "trip_um", "offset_um", "omega_rad_s", "duration_s", "smoothing_frac", "file")
 DRIFT_KEYS = ("offset", "amplitude", "omega_rad_s")
 HYSTERESIS_KEYS = ("operators", "loop_width_frac", "max_threshold_frac", "design_trip_um")
 STAGE_KEYS = ("model", "drift", "hysteresis", "noise_v", "seed", "adc_bits", "adc_range_v",
@@ -66,6 +66,7 @@ STAGE_KEYS = ("model", "drift", "hysteresis", "noise_v", "seed", "adc_bits", "ad
 CALIBRATION_KEYS = ("omega_rad_s", "periods", "include_drift", "tolerance_um")
 
 _DT = Interval(lo=0, hi=0.01, lo_open=True)
+_SMOOTHING = Interval(lo=0, hi=1, lo_open=True)
 _BITS = OffOrRange(8, 24)
 _REFERRED = "a mapping, or a path (relative to the config file) of a YAML file holding one"
 
@@ -153,7 +154,7 @@ def _config(reader: Reader, root: yaml.Node, base_dir: Path) -> Config:
     model = _model(top, "model", base_dir, default.model)
     gains = _gains(top, base_dir)
     reference_section = top.section("reference", REFERENCE_KEYS)
-    reference = _reference(reference_section)
+    reference = _reference(reference_section, base_dir)
     stage_section = top.section("stage", STAGE_KEYS)
     stage = _stage(stage_section, base_dir)
     _check_span(reader, reference, stage, reference_section, stage_section, top)
@@ -259,17 +260,46 @@ def _gain_set(gains: Section, name: str, base_dir: Path) -> GainSet:
     )
 
 
-def _reference(section: Section | None) -> ReferenceConfig:
+def _reference(section: Section | None, base_dir: Path) -> ReferenceConfig:
     default = ReferenceConfig()
     if section is None:
         return default
+    shape = section.choice("shape", default.shape, REFERENCE_SHAPES)
+    file = _file_path(section, "file", base_dir)
+    if shape == "file" and file is None and "file" not in section.nodes:
+        section.reader.report(section.key_line("shape"), section.sub("file"),
+                              "missing: reference.shape = file needs a file",
+                              "a CSV or HDF5 file with one period of x_um")
     return ReferenceConfig(
-        shape=section.choice("shape", default.shape, REFERENCE_SHAPES),
+        shape=shape,
         trip_um=section.number("trip_um", default.trip_um, POSITIVE),
         offset_um=section.number("offset_um", default.offset_um, ANY),
         omega_rad_s=section.numbers("omega_rad_s", default.omega_rad_s, POSITIVE),
         duration_s=section.number("duration_s", default.duration_s, POSITIVE),
+        smoothing_frac=section.number("smoothing_frac", default.smoothing_frac, _SMOOTHING),
+        file=file,
     )
+
+
+def _file_path(section: Section, key: str, base_dir: Path) -> str | None:
+    """A path (relative to the config's folder) that must name an existing file."""
+    if key not in section.nodes:
+        return None
+    node = section.nodes[key]
+    value = section.reader.value(node, section.sub(key))
+    if value is NO_VALUE or value is None:  # `file: null`, as dump_config writes an unset path
+        return None
+    if not isinstance(value, str) or not value:
+        section.reader.report(line_of(node), section.sub(key), "expected a file path",
+                              "a path relative to the config file", value)
+        return None
+    name = str(base_dir / value)
+    if not Path(name).is_file():
+        section.reader.report(line_of(node), section.sub(key), f"refers to a missing file {name}",
+                              "an existing file", value)
+        return None
+    # Absolute, so that the resolved config written into a run folder still finds it.
+    return str(Path(name).resolve())
 
 
 def _stage(section: Section | None, base_dir: Path) -> StageConfig:

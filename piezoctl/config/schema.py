@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 CONTROLLERS = ("emk", "observer", "proposed")
 LEARNING_LAWS = ("continuous", "literal")
-REFERENCE_SHAPES = ("sine",)
+REFERENCE_SHAPES = ("sine", "triangle", "file")
 
 
 @dataclass(frozen=True)
@@ -97,14 +97,16 @@ class GainSet:
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """Periodic reference ``x_d(t) = offset + trip/2 · (1 - cos ωt)``.
+    """Periodic reference ``x_d(t) = offset + trip · s(ωt)``, s in [0, 1].
 
-    It starts at its lowest point with zero velocity, where the stage rests.
+    ``sine``: s = (1 - cos ωt)/2, starting at its lowest point with zero
+    velocity, where the stage rests.  ``triangle``: the raster-scan triangle
+    with parabolic turnarounds.  ``file``: one period read from ``file``.
 
     Attributes
     ----------
     shape : str
-        ``'sine'``.
+        ``'sine'``, ``'triangle'`` or ``'file'``.
     trip_um : float
         Peak-to-peak travel, µm.
     offset_um : float
@@ -113,6 +115,12 @@ class ReferenceConfig:
         Angular velocities to run, rad/s.
     duration_s : float
         Length of one tracking run, s.
+    smoothing_frac : float
+        ``triangle`` only: fraction of the period spent in the two parabolic
+        turnarounds, in (0, 1].
+    file : str or None
+        ``file`` only: CSV (column ``x_um``) or HDF5 (dataset ``x_um``) with one
+        period of positions, µm, evenly spaced; resolved relative to the config.
     """
 
     shape: str = "sine"
@@ -120,6 +128,8 @@ class ReferenceConfig:
     offset_um: float = 0.0
     omega_rad_s: tuple[float, ...] = (10.0, 30.0, 50.0)
     duration_s: float = 5.0
+    smoothing_frac: float = 0.05
+    file: str | None = None
 
 
 @dataclass(frozen=True)
@@ -235,7 +245,7 @@ class Config:
         Nominal model the controllers use (eq 4).
     gains : dict of str to GainSet
         Gain sets keyed by controller name.
-    reference, stage, calibration
+    reference, stage, calibration, device
         See their classes.
     source : str or None
         Path of the YAML file.
@@ -249,5 +259,123 @@ class Config:
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     stage: StageConfig = field(default_factory=StageConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    device: "DeviceConfig" = field(default_factory=lambda: DeviceConfig())
     source: str | None = None
     text: str = ""
+
+
+DEVICE_AREFS = ("ground", "common", "diff", "other")
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """The real chain PCI-1716 → E-505 → P-517.3CD, and the safety of a session on it.
+
+    Used by the ``mock`` and ``comedi`` devices and by ``piezoctl track``; the
+    ``sim`` device ignores the converter fields (it uses ``stage:``).
+
+    Attributes
+    ----------
+    ai_subdevice, ai_channel, ai_range : int
+        Comedi analog-input subdevice, channel and range index (PCI-1716: 0, 0, 0 = ±10 V).
+    ai_range_v : tuple of float
+        The AI range the card must report for ``ai_range``, V; the mock's ADC range.
+    ai_bits : int
+        The mock ADC's resolution, bits (the card's comes from ``comedi_get_maxdata``).
+    ao_subdevice, ao_channel, ao_range : int
+        Comedi analog-output subdevice, channel and range index (PCI-1716: 1, 0, 0).
+    ao_range_v : tuple of float
+        The AO range the card must report for ``ao_range``, V; the mock's DAC range.
+    ao_bits : int
+        The mock DAC's resolution, bits.
+    aref : str
+        Analog reference of the AI channel: ``ground``, ``common``, ``diff`` or ``other``.
+    sensor_um_per_v : float
+        Sensor scaling, µm per sensor V (E-505 sensor module: 10).
+    sensor_offset_v : float
+        Sensor reading at zero displacement, V; subtracted from every reading.
+    amplifier_gain : float
+        E-505 voltage gain, output V per input V (10).
+    amplifier_input_v, amplifier_output_v : tuple of float
+        E-505 input range (−2..12 V) and output range (−30..130 V).
+    envelope_v : tuple of float
+        What the output guard lets out, V; must lie inside the amplifier's
+        input range and the card's AO range.
+    safe_v : float
+        Output a session starts and ends at, V; inside the envelope.
+    slew_v_per_s : float
+        Largest |Δu|/ΔT the guard lets out, V/s (1e4 V/s = 1 V a sample at 10 kHz).
+    ramp_v_per_s : float
+        Rate of the start-up and shutdown ramps, V/s; at most ``slew_v_per_s``.
+    settle_s : float
+        Hold at the reference's start before the controller starts, s.
+    travel_margin_um : float
+        How far the reference may reach beyond ``stage.travel_um``, µm.
+    following_error_um, following_error_s : float
+        Abort when |x − x_d| exceeds ``following_error_um`` for longer than
+        ``following_error_s`` (µm, s).
+    saturation_s : float
+        Abort when u is held at an envelope limit for longer than this, s.
+    stuck_samples : int
+        Abort when the sensor returns the same value this many samples in a
+        row while u moves by more than ``stuck_du_v`` (V).
+    stuck_du_v : float
+        See ``stuck_samples``, V.
+    read_timeout_s : float
+        Longest a sensor read may take before the session aborts, s.
+    overrun_budget : int
+        Overruns (a cycle not finished by the next tick) allowed after the
+        start-up grace before the session aborts; 0: none.
+    grace_s : float
+        Start-up grace during which overruns are counted but not held against the budget, s.
+    pace : bool
+        Pace the loop in real time; ``false`` (mock and sim only) runs as fast as it can.
+    latency_samples : int
+        Mock only: samples between an AO write and the amplifier seeing it.
+    realtime : bool
+        Ask for SCHED_FIFO, CPU affinity, mlockall and a frozen, disabled GC.
+    rt_priority : int
+        SCHED_FIFO priority, 1..99.
+    cpu : int
+        CPU the loop is pinned to; −1: the last CPU allowed.
+    fault_latch : str
+        File holding a latched fault; empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
+        else ``~/.local/state/piezoctl/fault.latch``.
+    """
+
+    ai_subdevice: int = 0
+    ai_channel: int = 0
+    ai_range: int = 0
+    ai_range_v: tuple[float, float] = (-10.0, 10.0)
+    ai_bits: int = 16
+    ao_subdevice: int = 1
+    ao_channel: int = 0
+    ao_range: int = 0
+    ao_range_v: tuple[float, float] = (-10.0, 10.0)
+    ao_bits: int = 16
+    aref: str = "ground"
+    sensor_um_per_v: float = 10.0
+    sensor_offset_v: float = 0.0
+    amplifier_gain: float = 10.0
+    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
+    amplifier_output_v: tuple[float, float] = (-30.0, 130.0)
+    envelope_v: tuple[float, float] = (-2.0, 10.0)
+    safe_v: float = 0.0
+    slew_v_per_s: float = 1.0e4
+    ramp_v_per_s: float = 100.0
+    settle_s: float = 0.02
+    travel_margin_um: float = 0.0
+    following_error_um: float = 10.0
+    following_error_s: float = 0.01
+    saturation_s: float = 0.05
+    stuck_samples: int = 500
+    stuck_du_v: float = 0.5
+    read_timeout_s: float = 0.01
+    overrun_budget: int = 0
+    grace_s: float = 0.05
+    pace: bool = True
+    latency_samples: int = 1
+    realtime: bool = True
+    rt_priority: int = 80
+    cpu: int = -1
+    fault_latch: str = ""

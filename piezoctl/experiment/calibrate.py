@@ -33,7 +33,7 @@ from piezoctl.io.hysteresis_file import load_hysteresis, save_hysteresis
 from piezoctl.devices.base import Device
 from piezoctl.devices.sim import make_sim
 from piezoctl.models.static import StaticHysteresis
-from piezoctl.reference import SHAPES, TWO_PI
+from piezoctl.reference import TWO_PI, shape_from_config
 from piezoctl.units import UM_PER_V, um_to_v
 
 #: Circular moving-average width (grid points) applied to the averaged loop.
@@ -127,7 +127,7 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
     """
     cal, dt = cfg.calibration, cfg.dt_s
     w = cal.omega_rad_s
-    shape = SHAPES[cfg.reference.shape]
+    shape = shape_from_config(cfg.reference)
     lo, trip = um_to_v(cfg.reference.offset_um), um_to_v(cfg.reference.trip_um)
     if device is None:
         device = make_sim(cfg, drift=cal.include_drift)
@@ -214,7 +214,7 @@ def validate(cfg: Config, result: CalibrationResult) -> float:
     mdl, hyst = cfg.model, result.hysteresis
     n = int(np.ceil(cfg.calibration.periods * TWO_PI / (w * dt)))
     theta = np.mod(w * np.arange(n) * dt, TWO_PI)
-    u = result.u_lo_v + result.u_span_v * SHAPES[cfg.reference.shape](theta)[0]
+    u = result.u_lo_v + result.u_span_v * shape_from_config(cfg.reference)(theta)[0]
     h = mdl.b * hyst.kappa * hyst.H(theta)
     x = simulate_model8(mdl.a1, mdl.a2, mdl.b, dt, u, h)
     m = result.y_loop_v.size
@@ -227,13 +227,22 @@ def calibration_key(cfg: Config) -> str:
     relevant = {
         "dt_s": cfg.dt_s,
         "model": [cfg.model.a1, cfg.model.a2, cfg.model.b],
-        "reference": [cfg.reference.shape, cfg.reference.offset_um, cfg.reference.trip_um],
+        "reference": [cfg.reference.shape, cfg.reference.offset_um, cfg.reference.trip_um,
+                      cfg.reference.smoothing_frac if cfg.reference.shape == "triangle" else None,
+                      _file_digest(cfg.reference.file) if cfg.reference.shape == "file" else None],
         "stage": asdict(cfg.stage),
         "calibration": asdict(cfg.calibration),
     }
     relevant["stage"]["model"].pop("source", None)
     text = json.dumps(relevant, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _file_digest(path: str | None) -> str | None:
+    """SHA-256 of a reference file's bytes, so that editing the file invalidates the cache."""
+    if path is None or not Path(path).is_file():
+        return None
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def default_cache_dir() -> Path:
