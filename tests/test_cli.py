@@ -109,7 +109,7 @@ def test_bad_config_one_line_per_problem(tmp_path):
 
 
 @pytest.mark.parametrize("args, needle", [
-    (("-c", "pid", "-w", 10), "pid"),
+    (("-c", "pi", "-w", 10), "pi"),
     (("-c", "emk", "-w", -3), "-3"),
     (("-c", "emk", "-w", 10, "-d", 0), "0"),
 ])

@@ -29,11 +29,12 @@ app = typer.Typer(
 
 
 class ControllerName(str, Enum):
-    """The paper's controllers."""
+    """The paper's controllers, and the PID baseline."""
 
     emk = "emk"
     observer = "observer"
     proposed = "proposed"
+    pid = "pid"
 
 
 ConfigArg = Annotated[

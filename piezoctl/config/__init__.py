@@ -5,7 +5,7 @@ Use :func:`load_config` to read a YAML file into a validated, frozen
 """
 
 from piezoctl.config.dumper import config_to_dict, dump_config
-from piezoctl.config.loader import default_gains, load_config, load_config_text
+from piezoctl.config.loader import default_gains, gain_set, load_config, load_config_text
 from piezoctl.config.schema import (
     CONTROLLERS,
     LEARNING_LAWS,
@@ -34,6 +34,7 @@ __all__ = [
     "StageConfig",
     "config_to_dict",
     "default_gains",
+    "gain_set",
     "dump_config",
     "load_config",
     "load_config_text",

@@ -21,19 +21,19 @@ from dataclasses import replace
 import numpy as np
 
 from piezoctl.config.schema import GainSet, ModelParams
-from piezoctl.controllers.composite import CompositeController
-from piezoctl.controllers.law import S_K, S_XPREV, S_Z, composite_step
+from piezoctl.controllers.composite import make_controller
 from piezoctl.models.plant import zoh_discretize
 
 
 def _probe(gains: GainSet, model: ModelParams, dt_s: float, plant: ModelParams | None):
     """One-sample map of the real kernel around the plant, as a function of (state, drift).
 
-    Returns a function ``step(v, d) -> v_next`` acting on v = [x, x', x_{k-1}, z]
-    (sensor V, V/s, V, V/s^2) with the reference at zero, the learning
-    memory's delayed term held at zero and a constant plant input d (sensor
-    V/s^2) added to ``b·u``; and the state size n (3 for EMK: no z).  The map
-    is linear in (v, d), so probing it with unit vectors gives the closed loop.
+    Returns a function ``step(v, d) -> v_next`` acting on v = [x, x', c...]
+    (sensor V, V/s, then the controller's linear states, e.g. x_{k-1} and z
+    for the paper's laws) with the reference at zero, the learning memory's
+    delayed term held at zero and a constant plant input d (sensor V/s^2)
+    added to ``b·u``; and the state size n.  The map is linear in (v, d), so
+    probing it with unit vectors gives the closed loop.
     """
     plant = plant or model
     zoh = zoh_discretize(plant.a1, plant.a2, dt_s)
@@ -41,23 +41,25 @@ def _probe(gains: GainSet, model: ModelParams, dt_s: float, plant: ModelParams |
     # could exceed the probe's arbitrary 1-s period and be refused.
     if gains.q_filter_hz:
         gains = replace(gains, q_filter_hz=0.0)
-    ctrl = CompositeController(gains, model, dt_s, period_s=1.0)
-    big_k = float(np.floor(ctrl.period_samples) + 10)  # past the first period: full learning gain
+    ctrl = make_controller(gains, model, dt_s, period_s=1.0, u_limits_v=(-np.inf, np.inf))
+    idx = list(ctrl.probe_indices)
+    n = 2 + len(idx)
 
     def step(v: np.ndarray, d: float) -> np.ndarray:
         ctrl.reset()
-        ctrl.state[S_XPREV], ctrl.state[S_Z], ctrl.state[S_K] = v[2], v[3], big_k
-        u = composite_step(ctrl.params, ctrl.state, ctrl.memory * 0.0, ctrl.table,
-                           v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
+        ctrl.set_steady()
+        ctrl.state[idx] = v[2:]
+        u = ctrl.kernel(ctrl.params, ctrl.state, ctrl.memory * 0.0, ctrl.table,
+                        v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
         xv = zoh.phi @ v[:2] + zoh.gamma * (plant.b * u + d)
-        return np.array([xv[0], xv[1], ctrl.state[S_XPREV], ctrl.state[S_Z]])
+        return np.concatenate([xv, ctrl.state[idx]])
 
-    return step, (3 if gains.controller == "emk" else 4)
+    return step, n
 
 
 def per_sample_matrix(gains: GainSet, model: ModelParams, dt_s: float,
                       plant: ModelParams | None = None) -> np.ndarray:
-    """Closed-loop transition matrix over one sample, shape (4, 4).
+    """Closed-loop transition matrix over one sample, shape (n, n).
 
     Parameters
     ----------
@@ -71,16 +73,17 @@ def per_sample_matrix(gains: GainSet, model: ModelParams, dt_s: float,
 
     Returns
     -------
-    ndarray, shape (4, 4), or (3, 3) for EMK
-        Acting on [x, x', x_{k-1}, z] with the reference at zero (EMK has no
-        observer state z: it stays 0).
+    ndarray, shape (n, n)
+        Acting on [x, x', controller states] with the reference at zero:
+        [x, x', x_{k-1}, z] for observer and proposed, [x, x', x_{k-1}] for
+        EMK (no observer state), [x, x', e_{k-1}, ∫, D(, notch)] for pid.
     """
     step, n = _probe(gains, model, dt_s, plant)
     m = np.zeros((n, n))
     for j in range(n):
-        v = np.zeros(4)
+        v = np.zeros(n)
         v[j] = 1.0
-        m[:, j] = step(v, 0.0)[:n]
+        m[:, j] = step(v, 0.0)
     return m
 
 
@@ -121,5 +124,5 @@ def steady_drift_error_v(gains: GainSet, model: ModelParams, dt_s: float, drift:
     """
     step, n = _probe(gains, model, dt_s, plant)
     m = per_sample_matrix(gains, model, dt_s, plant)
-    g = step(np.zeros(4), float(drift))[:n]
+    g = step(np.zeros(n), float(drift))
     return float(np.linalg.solve(np.eye(n) - m, g)[0])

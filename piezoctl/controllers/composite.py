@@ -15,7 +15,7 @@ from scipy.signal import firwin
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.law import (
     C_A1, C_A2, C_ALPHA, C_B, C_DT, C_K1, C_KAPPA, C_KP, C_KQ, C_LAM, C_N, C_QM, C_RHO,
-    N_CTRL_PARAMS, N_CTRL_STATE, PARTS, composite_step, memory_length,
+    N_CTRL_PARAMS, N_CTRL_STATE, PARTS, S_K, S_XPREV, S_Z, composite_step, memory_length,
 )
 from piezoctl.errors import ConfigError
 from piezoctl.models.static import StaticHysteresis
@@ -45,7 +45,13 @@ class CompositeController:
         After each step: u1, u2, u3 (V), d̂ (V/s^2), f̂ (V/s), r (V/s).
     part_names : tuple of str
         Names of the parts this controller has (EMK has no d̂, f̂, u3).
+    kernel : numba function
+        The per-sample kernel, for the fused loop.
+    probe_indices : tuple of int
+        Entries of ``state`` that are linear dynamic states (for the analysis).
     """
+
+    kernel = staticmethod(composite_step)
 
     def __init__(
         self,
@@ -57,7 +63,8 @@ class CompositeController:
     ):
         ff = feedforward if feedforward is not None else StaticHysteresis.none()
         if gains.controller not in ("emk", "observer", "proposed"):
-            raise ConfigError(f"controller = {gains.controller!r} unknown; allowed: emk, observer, proposed")
+            raise ConfigError(f"controller = {gains.controller!r} is not a composite law; allowed: emk, observer, "
+                              f"proposed (use make_controller for pid)")
         if not period_s > 0:
             raise ConfigError(f"reference period = {period_s} s must be > 0 s")
         self.name = gains.controller
@@ -92,7 +99,12 @@ class CompositeController:
             "proposed": ("u1", "u2", "u3", "d_hat", "f_hat"),
         }[self.name]
         self.parts = np.zeros(len(PARTS))
+        self.probe_indices = (S_XPREV,) if self.name == "emk" else (S_XPREV, S_Z)
         self.reset()
+
+    def set_steady(self) -> None:
+        """Past the first period (full learning gain, live derivative), for linear analysis."""
+        self.state[S_K] = float(np.floor(self.period_samples) + 10)
 
     @property
     def period_samples(self) -> float:
@@ -157,6 +169,15 @@ def make_controller(
     dt_s: float,
     period_s: float,
     feedforward: StaticHysteresis | None = None,
-) -> CompositeController:
-    """Build the controller named by ``gains.controller``."""
+    u_limits_v: tuple[float, float] = (-2.0, 12.0),
+):
+    """Build the controller named by ``gains.controller``.
+
+    ``u_limits_v`` (V) is the envelope the PID's anti-windup respects; the
+    paper's laws do not use it (the device's guard clamps every output).
+    """
+    if gains.controller == "pid":
+        from piezoctl.controllers.pid import PIDController
+
+        return PIDController(gains, model, dt_s, period_s, feedforward, u_limits_v)
     return CompositeController(gains, model, dt_s, period_s, feedforward)

@@ -22,9 +22,9 @@ from typing import Iterable
 
 import numpy as np
 
+from piezoctl.config.loader import gain_set
 from piezoctl.config.schema import Config
 from piezoctl.controllers.analysis import spectral_radius, steady_drift_error_v
-from piezoctl.errors import ConfigError
 from piezoctl.reference import PeriodicReference
 from piezoctl.units import UM_PER_V
 
@@ -132,13 +132,6 @@ class CheckReport:
         return all(g.ok for g in self.gains) and all(e.ok for e in self.envelope)
 
 
-def _require_gain_set(cfg: Config, controller: str) -> None:
-    if controller not in cfg.gains:
-        raise ConfigError(
-            f"controller = {controller!r} has no gain set in the config; allowed: {', '.join(cfg.gains)}"
-        )
-
-
 def check_gain_set(cfg: Config, controller: str) -> GainCheck:
     """Stability margins and steady drift error of one gain set at ``cfg.dt_s``.
 
@@ -147,7 +140,7 @@ def check_gain_set(cfg: Config, controller: str) -> GainCheck:
     cfg : Config
         Validated configuration.
     controller : str
-        Name of a gain set in ``cfg.gains``.
+        Name of a gain set in ``cfg.gains`` (or ``pid``, see :func:`piezoctl.config.gain_set`).
 
     Returns
     -------
@@ -158,8 +151,7 @@ def check_gain_set(cfg: Config, controller: str) -> GainCheck:
     ConfigError
         The config has no such gain set.
     """
-    _require_gain_set(cfg, controller)
-    g, dt, plant = cfg.gains[controller], cfg.dt_s, cfg.stage.model
+    g, dt, plant = gain_set(cfg, controller), cfg.dt_s, cfg.stage.model
     rho = spectral_radius(g, cfg.model, dt)
     rho_true = spectral_radius(g, cfg.model, dt, plant=plant)
     if rho_true < 1.0:
@@ -238,7 +230,7 @@ def check_config(cfg: Config, controllers: Iterable[str] | None = None) -> Check
     """
     names = list(cfg.gains) if controllers is None else list(controllers)
     for name in names:
-        _require_gain_set(cfg, name)
+        gain_set(cfg, name)  # refuse an unknown set before computing anything
     return CheckReport(
         dt_s=cfg.dt_s,
         drift_v_s2=cfg.stage.drift.offset,

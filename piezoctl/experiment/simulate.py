@@ -11,8 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezoctl.config.loader import gain_set
 from piezoctl.config.schema import Config
-from piezoctl.controllers.composite import CompositeController, make_controller
+from piezoctl.controllers.composite import make_controller
 from piezoctl.controllers.law import PARTS
 from piezoctl.errors import ConfigError, SimulationError
 from piezoctl.experiment.loop import closed_loop
@@ -83,7 +84,7 @@ class TrackingResult:
         return f"{self.controller}_w{self.omega_rad_s:g}"
 
 
-def run_closed_loop(stage: VirtualStage, ctrl: CompositeController, rs: ReferenceSamples):
+def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples):
     """Run a controller against the virtual stage over a sampled reference.
 
     Both are used from their current state (call ``reset()`` first for a
@@ -102,7 +103,7 @@ def run_closed_loop(stage: VirtualStage, ctrl: CompositeController, rs: Referenc
     h = stage.physics.hysteresis
     x, u, ua = np.zeros(n), np.zeros(n), np.zeros(n)
     parts = np.zeros((len(PARTS), n))
-    done = closed_loop(stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, stage.noise(n),
+    done = closed_loop(ctrl.kernel, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, stage.noise(n),
                        ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
                        rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts)
     stage.k += done
@@ -142,10 +143,7 @@ def run_tracking(
     SimulationError
         The loop diverged.
     """
-    if controller not in cfg.gains:
-        raise ConfigError(
-            f"controller = {controller!r} has no gain set in the config; allowed: {', '.join(cfg.gains)}"
-        )
+    gains = gain_set(cfg, controller)
     duration = cfg.reference.duration_s if duration_s is None else float(duration_s)
     if not duration > 0:
         raise ConfigError(f"duration = {duration} s must be > 0 s")
@@ -156,7 +154,7 @@ def run_tracking(
     rs = ref.sample(n, dt)
 
     stage = VirtualStage(build_stage_physics(cfg.stage, dt), seed=cfg.stage.seed)
-    ctrl = make_controller(cfg.gains[controller], cfg.model, dt, ref.period_s, hysteresis)
+    ctrl = make_controller(gains, cfg.model, dt, ref.period_s, hysteresis, cfg.stage.amplifier_input_v)
     x, u, ua, parts, done = run_closed_loop(stage, ctrl, rs)
     if done < n:
         raise SimulationError(
@@ -169,7 +167,7 @@ def run_tracking(
     traces = {"t": rs.t_s, "x_d": xd_um, "x": x_um, "e": e_um, "u": u, "u_applied": ua}
     for name in ctrl.part_names:
         traces[name] = parts[PARTS.index(name)]
-    g = cfg.gains[controller]
+    g = gains
     attrs = {
         "controller": controller,
         "omega_rad_s": float(omega_rad_s),
