@@ -24,7 +24,7 @@ _PROVENANCE = ("source", "text")
 def _plain(value):
     """Dataclasses to dicts, tuples to lists, recursively."""
     if isinstance(value, GainSet):
-        return _gain_set(value)
+        return gain_set_to_dict(value)
     if is_dataclass(value):
         return {_YAML_NAME.get(f.name, f.name): _plain(getattr(value, f.name))
                 for f in fields(value) if f.name not in _PROVENANCE}
@@ -35,8 +35,8 @@ def _plain(value):
     return value
 
 
-def _gain_set(gains: GainSet) -> dict:
-    """The keys a gain set of its controller may have (the controller is its key)."""
+def gain_set_to_dict(gains: GainSet) -> dict:
+    """The keys a gain set of its controller may have (the controller is its key), YAML names."""
     allowed = GAIN_KEYS.get(gains.controller, GAIN_KEYS["proposed"])
     plain = {_YAML_NAME.get(f.name, f.name): getattr(gains, f.name) for f in fields(gains)}
     return {key: plain[key] for key in allowed}
