@@ -51,3 +51,17 @@ calibration:                # static-hysteresis calibration, eq 5-7
   periods: 2                # periods run; the first (virgin curve) is discarded
   include_drift: false      # drift off during calibration (see CalibrationConfig)
   tolerance_um: 0.05        # how closely the output must span the trip, µm
+
+identification:             # piezoctl identify: 0.1 V swept sine (Section 2.1)
+  amplitude_v: 0.1          # peak, V (0.2 V peak-to-peak)
+  offset_v: 4.0             # operating point, amplifier-input V
+  band_hz: [1, 2000]        # sweep and fit band, Hz
+  duration_s: 20            # logarithmic chirp length, s
+  settle_s: 0.5             # hold at the operating point first, s
+  segment_s: 0              # Welch segment, s (0: 3/band_hz[0], power of 2)
+  order: 2                  # poles (2: eq 4)
+  zeros: 0
+  delay_s: 0                # input delay, s (fixed, or start value)
+  fit_delay: false          # estimate the delay (use on hardware: 1-sample latency)
+  min_coherence: 0.5        # points below are left out
+  min_coverage: 0.5         # coherent share of the band (log scale) needed

@@ -223,8 +223,8 @@ def test_unknown_keys_are_refused_with_a_suggestion(text, line, path, suggestion
 
 
 def test_unknown_controller_is_named_as_such():
-    message = only_problem("gains:\n  pid: {lambda: 1, alpha: 1}\n")
-    assert message.startswith(f"{BAD}:2: gains.pid: unknown controller")
+    message = only_problem("gains:\n  lqr: {lambda: 1, alpha: 1}\n")
+    assert message.startswith(f"{BAD}:2: gains.lqr: unknown controller")
 
 
 def test_emk_refuses_observer_gain():
@@ -409,7 +409,8 @@ def test_loader_knows_every_schema_field():
 
     assert yaml_names(Config) == list(loader.TOP_KEYS)
     assert yaml_names(ModelParams) == list(loader.MODEL_KEYS)
-    assert yaml_names(GainSet) == list(loader.GAIN_KEYS["proposed"])
+    # Every GainSet field is some controller's key, and every controller key is a field.
+    assert set(yaml_names(GainSet)) == set().union(*loader.GAIN_KEYS.values())
     assert yaml_names(ReferenceConfig) == list(loader.REFERENCE_KEYS)
     assert yaml_names(StageConfig) == list(loader.STAGE_KEYS)
     assert yaml_names(DriftConfig) == list(loader.DRIFT_KEYS)
