@@ -4,7 +4,7 @@ Use :func:`load_config` to read a YAML file into a validated, frozen
 :class:`Config`; :func:`dump_config` writes one back.
 """
 
-from piezoctl.config.dumper import config_to_dict, dump_config
+from piezoctl.config.dumper import config_to_dict, dump_config, gain_set_to_dict
 from piezoctl.config.loader import default_gains, gain_set, load_config, load_config_text
 from piezoctl.config.schema import (
     CONTROLLERS,
@@ -35,6 +35,7 @@ __all__ = [
     "config_to_dict",
     "default_gains",
     "gain_set",
+    "gain_set_to_dict",
     "dump_config",
     "load_config",
     "load_config_text",

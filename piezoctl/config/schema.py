@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-CONTROLLERS = ("emk", "observer", "proposed")
+CONTROLLERS = ("emk", "observer", "proposed", "pid")
 LEARNING_LAWS = ("continuous", "literal")
 REFERENCE_SHAPES = ("sine", "triangle", "file")
 
@@ -79,6 +79,15 @@ class GainSet:
         Cut-off (Hz) of a zero-phase low-pass Q-filter applied to the
         learning memory before it is reused, ``f̂_k = Sat_ρ(Q[f̂](t_k - T)) - ...``;
         0 (default) is the paper's law without a filter.
+    ki, kd : float
+        ``pid`` only: integral (V/(V·s)) and derivative (V·s/V) gains; with
+        ``kp`` (V/V) the PID gains.  0 takes the IMC rule's value.
+    tau_c_s : float
+        ``pid`` only: closed-loop time constant of the IMC tuning rule, s.
+    d_filter_ratio : float
+        ``pid`` only: N of the derivative filter, Tf = tau_c_s / N.
+    notch_hz, notch_q : float
+        ``pid`` only: notch on the feedback at notch_hz (0: off), quality Q.
     source : str or None
         File the gain set was read from.
     """
@@ -92,6 +101,12 @@ class GainSet:
     rho: float = 1.0e5
     learning_law: str = "continuous"
     q_filter_hz: float = 0.0
+    ki: float = 0.0
+    kd: float = 0.0
+    tau_c_s: float = 1.0e-3
+    d_filter_ratio: float = 10.0
+    notch_hz: float = 0.0
+    notch_q: float = 1.0
     source: str | None = None
 
 
@@ -245,7 +260,7 @@ class Config:
         Nominal model the controllers use (eq 4).
     gains : dict of str to GainSet
         Gain sets keyed by controller name.
-    reference, stage, calibration, device
+    reference, stage, calibration, device, identification, compare
         See their classes.
     source : str or None
         Path of the YAML file.
@@ -260,6 +275,8 @@ class Config:
     stage: StageConfig = field(default_factory=StageConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     device: "DeviceConfig" = field(default_factory=lambda: DeviceConfig())
+    identification: "IdentificationConfig" = field(default_factory=lambda: IdentificationConfig())
+    compare: "CompareConfig" = field(default_factory=lambda: CompareConfig())
     source: str | None = None
     text: str = ""
 
@@ -379,3 +396,99 @@ class DeviceConfig:
     rt_priority: int = 80
     cpu: int = -1
     fault_latch: str = ""
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    """The swept-sine identification of ``piezoctl identify`` (Section 2.1).
+
+    The device is brought to ``offset_v`` (overshooting by ``amplitude_v`` so
+    that rate-independent hysteresis memory is set at the top of the swing),
+    held ``settle_s``, then driven with a logarithmic chirp
+    ``offset_v + amplitude_v · sin(φ(t))`` sweeping ``band_hz`` in
+    ``duration_s``.  H1 and its coherence are estimated over ``band_hz`` and
+    the model ``G(s) = N(s)/D(s) · exp(-s delay)`` is fitted.
+
+    Attributes
+    ----------
+    amplitude_v : float
+        Peak amplitude of the swept sine, amplifier-input V (0.1 V: 0.2 V
+        peak-to-peak, the paper's 0.1 V signal read as an amplitude).
+    offset_v : float
+        Operating point the sweep is centred on, amplifier-input V.
+    band_hz : tuple of float
+        Sweep and analysis band (lo, hi), Hz.
+    duration_s : float
+        Length of the sweep, s.
+    settle_s : float
+        Hold at the operating point before the sweep, s (not recorded).
+    segment_s : float
+        Welch segment length, s; 0: automatic (three periods of band_hz[0],
+        rounded up to a power of two samples).
+    order : int
+        Number of poles n (2: eq 4).
+    zeros : int
+        Number of zeros m, 0 <= m < n.
+    delay_s : float
+        Input delay, s: fixed, or the start value when ``fit_delay``.
+    fit_delay : bool
+        Estimate the delay too.
+    min_coherence : float
+        Frequency points with γ² below it are left out of the fit.
+    min_coverage : float
+        Fraction of the band (on a log-frequency scale) that must reach
+        ``min_coherence`` for the fit to be trusted, in (0, 1].
+    """
+
+    amplitude_v: float = 0.1
+    offset_v: float = 4.0
+    band_hz: tuple[float, float] = (1.0, 2000.0)
+    duration_s: float = 20.0
+    settle_s: float = 0.5
+    segment_s: float = 0.0
+    order: int = 2
+    zeros: int = 0
+    delay_s: float = 0.0
+    fit_delay: bool = False
+    min_coherence: float = 0.5
+    min_coverage: float = 0.5
+
+
+COMPARE_EXECUTORS = ("processes", "serial", "local")
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """Settings of ``piezoctl compare`` (the ``compare:`` section).
+
+    Attributes
+    ----------
+    controllers : tuple of str
+        Gain sets to compare; empty (default): every gain set in ``gains``.
+    sweep : dict of str to tuple
+        Dotted config path -> values to sweep, e.g. ``{'proposed.kp': (3000, 6000)}``
+        (a path starting with a controller is short for ``gains.<controller>...``).
+        Expanded into the cartesian product with ω and the controllers.
+    executor : str
+        ``processes`` (a local process pool, default), ``serial`` (in this
+        process), ``local`` (a Dask LocalCluster) or ``tcp://HOST:PORT`` (an
+        existing Dask scheduler).
+    workers : int
+        Worker processes for ``processes`` and ``local``; 0: one per core.
+    thresholds : dict of str to float
+        Largest acceptable MAE per controller, µm; a run above it fails the compare.
+    traces : str
+        Which runs keep their traces: ``auto`` (all without a sweep, none with
+        one), ``all``, ``none`` or ``first:N``.
+    saturation_frac : float
+        A run whose u sits at the amplifier rail for more than this fraction
+        of its samples fails as saturated.
+    """
+
+    controllers: tuple[str, ...] = ()
+    sweep: dict[str, tuple] = field(default_factory=dict)
+    executor: str = "processes"
+    workers: int = 0
+    thresholds: dict[str, float] = field(default_factory=dict)
+    traces: str = "auto"
+    saturation_frac: float = 0.05
