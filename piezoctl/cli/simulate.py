@@ -15,6 +15,8 @@ from piezoctl.errors import PiezoctlError
 @app.command()
 def calibrate(
     config: ConfigArg = None,
+    device: Annotated[str, typer.Option(
+        "--device", help="sim (default), mock or comedi:/dev/comedi0.")] = "sim",
     out: OutOpt = None,
 ) -> None:
     """Calibrate the static hysteresis (eq 5-7) with a 1 rad/s open-loop loop; writes hysteresis.h5."""
@@ -24,7 +26,12 @@ def calibrate(
 
     try:
         cfg, text = load(config)
-        result = run_calibration(cfg)
+        if device == "sim":
+            result = run_calibration(cfg)
+        else:
+            from piezoctl.devices import open_device
+
+            result = run_calibration(cfg, open_device(device, cfg))
         folder = out or default_run_dir(cfg.source, "calibrate")
         with staged_run_dir(folder) as tmp:
             (tmp / "config.yaml").write_text(text)

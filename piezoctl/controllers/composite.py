@@ -52,6 +52,7 @@ class CompositeController:
     """
 
     kernel = staticmethod(composite_step)
+    kernel_id = 0  # piezoctl.experiment.loop.KERNEL_COMPOSITE
 
     def __init__(
         self,

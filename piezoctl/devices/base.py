@@ -18,10 +18,16 @@ from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from piezoctl.errors import ConfigError
+from piezoctl.errors import ConfigError, PiezoctlError
 
 if TYPE_CHECKING:  # pragma: no cover
     from piezoctl.config.schema import Config
+
+
+class DeviceError(PiezoctlError, OSError):
+    """The device failed: it cannot be opened, a read or write returned an error, a timeout."""
+
+    exit_code = 1
 
 
 @dataclass(frozen=True)
@@ -79,6 +85,44 @@ class Device(Protocol):
         """
 
 
+@runtime_checkable
+class OutputChannel(Protocol):
+    """An output-only handle on a device's AO, opened by the session's supervisor.
+
+    It drives the output safe after the loop's process died, so it must work
+    from another process than the one that opened the device.
+    """
+
+    def write_v(self, u_v: float) -> float:
+        """Write ``u_v`` (amplifier-input V); return what was written."""
+
+    def close(self) -> None:
+        """Release the handle (the output keeps its value)."""
+
+
+@runtime_checkable
+class SessionDevice(Device, Protocol):
+    """A device a real-time ``track`` session can run on (``mock``, ``comedi``).
+
+    Attributes
+    ----------
+    paced : bool
+        True when ``read_v`` blocks until the next sample (the card's timed
+        acquisition paces the loop); False when the session paces itself.
+    ao_range_v : tuple of float
+        The card's AO range, V (the guard's envelope must lie inside it).
+    """
+
+    paced: bool
+    ao_range_v: tuple[float, float]
+
+    def on_phase(self, phase: str) -> None:
+        """The session enters ``ramp_in``, ``loop`` or ``ramp_out``."""
+
+    def output_channel(self) -> OutputChannel:
+        """A new output-only handle on the same AO (see :class:`OutputChannel`)."""
+
+
 #: Device kinds by name: factory(cfg, address) -> Device.  Backends register here.
 REGISTRY: dict[str, Callable[["Config", str], Device]] = {}
 
@@ -104,11 +148,8 @@ def open_device(spec: str, cfg: "Config") -> Device:
     from piezoctl.devices import sim  # noqa: F401
 
     kind, _, address = spec.partition(":")
-    if kind not in REGISTRY:
-        try:
-            __import__(f"piezoctl.devices.{kind}")
-        except ImportError:
-            pass
+    if kind not in REGISTRY and kind in ("mock", "comedi"):
+        __import__(f"piezoctl.devices.{kind}")  # comedi imports comedilib only when opened
     if kind not in REGISTRY:
         raise ConfigError(f"--device = {spec!r} unknown; allowed: {', '.join(sorted(REGISTRY))} "
                           f"(e.g. sim, mock, comedi:/dev/comedi0)")

@@ -13,21 +13,27 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from piezoctl.controllers.law import composite_step
+from piezoctl.controllers.pid import pid_step
 from piezoctl.models.stage import P_DT, stage_apply, stage_measure
+
+#: Controller kernels by ``kernel_id``.  An integer switch, not a function-typed argument:
+#: numba's on-disk cache index cannot hold function types safely across processes.
+KERNEL_COMPOSITE, KERNEL_PID = 0, 1
 
 #: Position magnitude (sensor V) beyond which a run is declared diverged.
 DIVERGED_V = 1.0e3
 
 
 @njit(cache=True)
-def closed_loop(kernel, sp, weights, thresholds, xv, play, noise,
+def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
                 cp, cs, mem, table, xd, dxd, ddxd, phase,
                 x_out, u_out, ua_out, parts_out):
-    """Run the closed loop over ``xd.size`` samples with the controller ``kernel``.
+    """Run the closed loop over ``xd.size`` samples with the controller ``kernel_id``.
 
-    ``kernel`` is a numba function with the signature of
-    :func:`~piezoctl.controllers.law.composite_step` (numba compiles one loop
-    per kernel).
+    ``kernel_id`` selects :func:`~piezoctl.controllers.law.composite_step`
+    (:data:`KERNEL_COMPOSITE`) or :func:`~piezoctl.controllers.pid.pid_step`
+    (:data:`KERNEL_PID`); both have the same signature.
 
     Writes the ADC reading ``x_out[k]`` (V), the controller output
     ``u_out[k]`` (V), the voltage that reached the amplifier ``ua_out[k]`` (V)
@@ -39,7 +45,10 @@ def closed_loop(kernel, sp, weights, thresholds, xv, play, noise,
     parts = np.zeros(parts_out.shape[0])
     for k in range(xd.size):
         y = stage_measure(sp, xv, noise[k])
-        u = kernel(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+        if kernel_id == KERNEL_PID:
+            u = pid_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+        else:
+            u = composite_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
         if not np.isfinite(u) or abs(xv[0]) > DIVERGED_V:
             return k
         ua = stage_apply(sp, xv, play, weights, thresholds, u, k * dt)

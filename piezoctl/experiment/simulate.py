@@ -103,7 +103,7 @@ def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples):
     h = stage.physics.hysteresis
     x, u, ua = np.zeros(n), np.zeros(n), np.zeros(n)
     parts = np.zeros((len(PARTS), n))
-    done = closed_loop(ctrl.kernel, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, stage.noise(n),
+    done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, stage.noise(n),
                        ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
                        rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts)
     stage.k += done

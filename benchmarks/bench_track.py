@@ -1,0 +1,92 @@
+"""Cost of one real-time control step of ``piezoctl track``: controller, guard and recording.
+
+Times, step by step with the monotonic clock, the same operations the loop of
+:mod:`piezoctl.experiment.loop_rt` does between reading the sensor and the next
+tick (controller ``step``, the output guard, the watchdog bookkeeping and the
+store into the shared ring), on a recorded sensor trace; and, for reference,
+the whole cycle with the mock device's read and write.  Prints figures and
+ends with one JSON line.  Target: p99 < 10 µs.
+"""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from piezoctl.config import load_config  # noqa: E402
+from piezoctl.controllers.composite import make_controller  # noqa: E402
+from piezoctl.devices.guard import OutputGuard, check_limits  # noqa: E402
+from piezoctl.devices.mock import MockDevice, MockHardware  # noqa: E402
+from piezoctl.experiment.loop_rt import COLUMNS  # noqa: E402
+from piezoctl.io.stream import H_LAST_U, H_N, SharedRing  # noqa: E402
+from piezoctl.reference import PeriodicReference  # noqa: E402
+
+N = 50_000
+CFG = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.yaml")
+
+
+def run(with_device: bool) -> np.ndarray:
+    cfg, d = CFG, CFG.device
+    ref = PeriodicReference.from_config(cfg.reference, 30.0)
+    rs = ref.sample(N, cfg.dt_s)
+    ctrl = make_controller(cfg.gains["proposed"], cfg.model, cfg.dt_s, ref.period_s)
+    guard = OutputGuard(check_limits(d.envelope_v, d.safe_v, d.slew_v_per_s, d.ramp_v_per_s, cfg.dt_s,
+                                     d.amplifier_input_v, d.ao_range_v))
+    ring = SharedRing(len(COLUMNS))
+    hdr, data, cap, parts = ring.header, ring.data, ring.capacity, ctrl.parts
+    dev = MockDevice(cfg, (), MockHardware(None))
+    dev.open()
+    x_meas = rs.x_d + 0.001 * np.random.default_rng(0).standard_normal(N)
+    pc = time.perf_counter_ns
+    cost = np.empty(N, dtype=np.int64)
+    fe = sat = 0
+    x_prev = np.nan
+    for k in range(N):
+        ts = pc()
+        x = dev.read_v() if with_device else x_meas[k]
+        xdk = rs.x_d[k]
+        u = ctrl.step(x, xdk, rs.dx_d[k], rs.ddx_d[k], rs.phase_rad[k])
+        v = guard(u)
+        ua = dev.write_v(v) if with_device else v
+        hdr[H_LAST_U] = v
+        fe = fe + 1 if abs(x - xdk) > 1.0 else 0
+        sat = sat + 1 if guard.clamped else 0
+        x_prev = x  # noqa: F841
+        row = data[k % cap]
+        row[0], row[1], row[2], row[3], row[4], row[5] = k * 1e-4, xdk, x, u, v, ua
+        row[6:11] = parts[:5]
+        te = pc()
+        row[11], row[12], row[13] = 0.0, 0.0, (te - ts) * 1e-9
+        hdr[H_N] = k + 1
+        cost[k] = pc() - ts
+    return cost[1000:] / 1e3  # µs, after warm-up
+
+
+def main() -> None:
+    from piezoctl.experiment.realtime import acquire_realtime
+
+    print(acquire_realtime(True).line(), "(as the loop process)")
+    step = run(False)
+    cycle = run(True)
+    out = {
+        "step_p50_us": float(np.percentile(step, 50)), "step_p99_us": float(np.percentile(step, 99)),
+        "step_max_us": float(step.max()),
+        "cycle_with_mock_p50_us": float(np.percentile(cycle, 50)),
+        "cycle_with_mock_p99_us": float(np.percentile(cycle, 99)),
+        "steps": int(step.size), "target_p99_us": 10.0, "cpus": os.cpu_count(),
+    }
+    print(f"control step (controller + guard + recording): p50 {out['step_p50_us']:.2f} µs, "
+          f"p99 {out['step_p99_us']:.2f} µs, max {out['step_max_us']:.1f} µs over {step.size} steps")
+    print(f"whole cycle with the mock's read and write:     p50 {out['cycle_with_mock_p50_us']:.2f} µs, "
+          f"p99 {out['cycle_with_mock_p99_us']:.2f} µs")
+    print(f"target p99 < 10 µs: {'met' if out['step_p99_us'] < 10 else 'MISSED'}")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
