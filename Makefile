@@ -22,8 +22,10 @@ demo: install
 test: install
 	$(BIN)/python -m pytest
 
+# Every benchmark in turn (inner loop vs python-control, sweep throughput, track step cost);
+# ends with one JSON line merging theirs.
 bench: install
-	$(BIN)/python benchmarks/bench_inner_loop.py
+	$(BIN)/python benchmarks/run_all.py
 
 # Long-run behaviour of the learning law (10 simulated minutes at 50 rad/s, with and without the Q-filter).
 soak: install
