@@ -188,7 +188,7 @@ def test_check_controller_without_gain_set(tmp_path):
 
 
 def test_simulate_warns_on_unstable_gain_set(tmp_path):
-    r = invoke("simulate", LITERAL, "-c", "proposed", "-w", 10, "-d", 0.2, "--out", tmp_path / "lit")
+    r = invoke("simulate", LITERAL, "-c", "proposed", "-w", 10, "-d", 0.2, "--out", tmp_path / "lit", "--no-report")
     warnings = [ln for ln in r.output.splitlines() if ln.startswith("warning:")]
     assert len(warnings) == 1
     assert "proposed" in warnings[0] and "unstable" in warnings[0] and "5.164" in warnings[0]
@@ -198,11 +198,11 @@ def test_simulate_warns_on_unstable_gain_set(tmp_path):
 
 def test_simulate_does_not_warn_on_stable_gain_sets(tmp_path):
     for c in ("proposed", "emk"):
-        r = invoke("simulate", PAPER, "-c", c, "-w", 10, "-d", 0.2, "--out", tmp_path / c)
+        r = invoke("simulate", PAPER, "-c", c, "-w", 10, "-d", 0.2, "--out", tmp_path / c, "--no-report")
         assert r.exit_code == 0, r.output
         assert "warning" not in r.output
     # The literal config's stable sets do not warn either.
-    r = invoke("simulate", LITERAL, "-c", "observer", "-w", 10, "-d", 0.2, "--out", tmp_path / "obs")
+    r = invoke("simulate", LITERAL, "-c", "observer", "-w", 10, "-d", 0.2, "--out", tmp_path / "obs", "--no-report")
     assert r.exit_code == 0 and "warning" not in r.output
 
 

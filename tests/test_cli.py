@@ -56,7 +56,8 @@ def test_simulate_prints_mae_equal_to_traces(sim_run):
 
 def test_trace_layout(sim_run):
     out, _ = sim_run
-    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "hysteresis.h5", "traces.h5"]
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "figures", "hysteresis.h5", "report.html",
+                                                     "traces.h5"]
     with h5py.File(out / "traces.h5", "r") as f:
         assert f.attrs["piezoctl_version"] == __version__
         assert "gains:" in f.attrs["config_yaml"] and "created_utc" in f.attrs
@@ -80,7 +81,7 @@ def test_config_yaml_is_the_resolved_config_and_reloads(sim_run):
 
 def test_default_config_runs_embedded_stage(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    r = invoke("simulate", "--controller", "emk", "--omega", 10, "--duration", 0.5)
+    r = invoke("simulate", "--controller", "emk", "--omega", 10, "--duration", 0.5, "--no-report")
     assert r.exit_code == 0, r.output
     assert len(list((tmp_path / "runs").iterdir())) == 1
 
@@ -92,7 +93,7 @@ def test_calibrate_writes_table(tmp_path):
     assert (tmp_path / "cal" / "hysteresis.h5").exists()
     # ... and simulate can use it.
     r = invoke("simulate", PAPER, "-c", "observer", "-w", 10, "-d", 0.5,
-               "--hysteresis", tmp_path / "cal" / "hysteresis.h5", "--out", tmp_path / "sim")
+               "--hysteresis", tmp_path / "cal" / "hysteresis.h5", "--out", tmp_path / "sim", "--no-report")
     assert r.exit_code == 0, r.output
 
 

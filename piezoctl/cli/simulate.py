@@ -61,6 +61,8 @@ def simulate(
     hysteresis: Annotated[Optional[Path], typer.Option("--hysteresis", exists=True, dir_okay=False,
                                                        help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
     out: OutOpt = None,
+    report: Annotated[bool, typer.Option("--report/--no-report",
+                                         help="Write report.html and figures/ into the run folder.")] = True,
 ) -> None:
     """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
     from piezoctl.experiment.calibrate import load_or_calibrate
@@ -90,3 +92,15 @@ def simulate(
                f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "
                f"max |e| {m.max_abs_e_um:.3f} µm), u in {m.u_min_v:.2f}..{m.u_max_v:.2f} V")
     typer.echo(f"wrote {folder}")
+    if report:
+        write_report_or_warn(folder)
+
+
+def write_report_or_warn(folder: Path) -> None:
+    """Add report.html to a finished run folder; a failure warns and keeps the run's data."""
+    from piezoctl.report import write_report
+
+    try:
+        typer.echo(f"wrote {write_report(folder)}")
+    except PiezoctlError as exc:
+        typer.echo(f"warning: no report for {folder}: {exc}", err=True)
