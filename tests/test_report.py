@@ -199,7 +199,7 @@ def test_compare_report_page(compare_report, rf):
     assert "http://" not in page and "https://" not in page  # nothing to fetch
     table = re.search(r"<table id=mae-table.*?</table>", page, re.S).group(0)
     rows = re.findall(r"<tr[^>]*><td", table)
-    assert len(rows) == len(json.loads((d / "mae.json").read_text())) == 10
+    assert len(rows) == len(json.loads((d / "mae.json").read_text())["rows"]) == 10
     prop30 = re.search(r"<td class=l>proposed_w30</td>.*?</tr>", table).group(0)
     assert "0.2885" in prop30 and "0.0054" in prop30  # Table 2 and Section 5 beside ours
     assert f"{rf.runs[5].metric('mae_um'):.4g}" in table

@@ -55,7 +55,7 @@ def write_compare_folder(out: Path, cfg, cal, results, extra_variants: int = 0) 
                  "status": "diverged at t = 0.1 s"})
     write_traces(out / "traces.h5", runs, config_yaml=text, kind="compare")
     (out / "config.yaml").write_text(text)
-    (out / "mae.json").write_text(json.dumps(rows))
+    (out / "mae.json").write_text(json.dumps({"kind": "compare", "rows": rows}))  # as compare writes it
     save_hysteresis(out / "hysteresis.h5", cal.hysteresis, cal.u_loop_v, cal.y_loop_v)
     return out
 

@@ -5,7 +5,7 @@ To add a command, write ``piezoctl/cli/<name>.py`` decorating a function with
 """
 
 from piezoctl.cli.app import app
-from piezoctl.cli import check, simulate  # noqa: F401  (register commands)
+from piezoctl.cli import check, compare, identify, report, simulate, track, tune  # noqa: F401  (register commands)
 
 
 def main() -> None:

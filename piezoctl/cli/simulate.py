@@ -96,11 +96,14 @@ def simulate(
         write_report_or_warn(folder)
 
 
-def write_report_or_warn(folder: Path) -> None:
-    """Add report.html to a finished run folder; a failure warns and keeps the run's data."""
+def write_report_or_warn(folder: Path, echo: bool = True) -> None:
+    """Add report.html to a finished run folder; a failure warns (stderr) and keeps the run's data."""
     from piezoctl.report import write_report
 
     try:
-        typer.echo(f"wrote {write_report(folder)}")
+        page = write_report(folder)
     except PiezoctlError as exc:
         typer.echo(f"warning: no report for {folder}: {exc}", err=True)
+        return
+    if echo:
+        typer.echo(f"wrote {page}")

@@ -253,6 +253,20 @@ def default_cache_dir() -> Path:
     return Path(base) / "piezoctl"
 
 
+def hysteresis_file_for(cfg: Config, hysteresis_file: Path | None = None,
+                        cache_dir: Path | None = None) -> Path | None:
+    """The hysteresis.h5 (with its loop) behind :func:`load_or_calibrate`'s table for ``cfg``.
+
+    ``hysteresis_file`` itself if given, else the cache entry (calibrating
+    first if it is missing); None if the cache could not be written.
+    """
+    if hysteresis_file is not None:
+        return Path(hysteresis_file)
+    load_or_calibrate(cfg, None, cache_dir)
+    cache = (cache_dir or default_cache_dir()) / f"hysteresis-{calibration_key(cfg)}.h5"
+    return cache if cache.exists() else None
+
+
 def load_or_calibrate(cfg: Config, hysteresis_file: Path | None = None,
                       cache_dir: Path | None = None) -> tuple[StaticHysteresis, str]:
     """The static hysteresis for ``cfg``: from a file, the cache, or a fresh calibration.

@@ -161,9 +161,10 @@ def tune(cfg: Config, controller: str, table: StaticHysteresis | None, *, budget
     per_gen = popsize * len(names)
     maxiter = max(1, budget // per_gen - 1)
     start = np.array([math.log10(min(max(getattr(base, n), 10 ** b[0]), 10 ** b[1])) for n, b in zip(names, bounds)])
+    # Evaluate the starting set here first: it compiles the kernels before a forked pool copies us.
+    before_val, before_maes, _ = objective.evaluate(base)
     res = differential_evolution(objective, bounds, maxiter=maxiter, popsize=popsize, seed=seed, x0=start,
                                  tol=1e-3, polish=False, updating="deferred", workers=workers)
-    before_val, before_maes, _ = objective.evaluate(base)
     after = objective.gains(res.x)
     after_val, after_maes, _ = objective.evaluate(after)
     if not after_val < before_val:

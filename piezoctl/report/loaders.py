@@ -269,11 +269,15 @@ def _rows_from_runs(runs: list[TrackingRun]) -> list[dict]:
 
 
 def load_mae_json(path: Path) -> list[dict]:
-    """mae.json: a list of row objects with at least controller and omega_rad_s."""
+    """mae.json: compare's document ``{"rows": [...], ...}`` (or a bare list of rows).
+
+    Each row has at least controller and omega_rad_s.
+    """
     try:
-        rows = json.loads(path.read_text())
+        doc = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise DataError(f"{path}: cannot read MAE table ({exc})") from None
+    rows = doc.get("rows") if isinstance(doc, dict) else doc
     if not isinstance(rows, list) or not all(isinstance(r, dict) and "controller" in r and "omega_rad_s" in r
                                              for r in rows):
         raise DataError(f"{path}: expected a JSON list of rows with controller and omega_rad_s")

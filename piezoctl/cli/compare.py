@@ -1,0 +1,182 @@
+"""``compare``: the paper's comparison (Section 5, Table 2) as a parallel, resumable sweep."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from piezoctl.cli.app import ConfigArg, app, bounded, fail, load
+from piezoctl.cli.simulate import write_report_or_warn
+from piezoctl.errors import PiezoctlError
+
+
+class _Progress:
+    """Progress of the runs on stderr: a rich bar on a terminal, a log line every few seconds otherwise."""
+
+    def __init__(self, every_s: float = 2.0) -> None:
+        self.every_s = every_s
+        self.bar = None
+        self.t0 = self.last = time.monotonic()
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.monotonic()
+        if done == 0:
+            self.t0 = self.last = now
+            if sys.stderr.isatty():
+                from rich.console import Console
+                from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                           TimeElapsedColumn, TimeRemainingColumn)
+
+                self.bar = Progress(TextColumn("compare"), BarColumn(), MofNCompleteColumn(),
+                                    TextColumn("runs"), TimeElapsedColumn(), TextColumn("ETA"),
+                                    TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+                self.bar.start()
+                self.task = self.bar.add_task("runs", total=total)
+            else:
+                typer.echo(f"compare: computing {total} runs", err=True)
+            return
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done)
+        elif now - self.last >= self.every_s or done == total:
+            self.last = now
+            elapsed = now - self.t0
+            eta = elapsed / done * (total - done)
+            typer.echo(f"compare: {done}/{total} runs ({100 * done / total:.0f} %), {elapsed:.1f} s elapsed, "
+                       f"ETA {eta:.1f} s", err=True)
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+
+def _describe(row: dict, names: list[str]) -> str:
+    point = "".join(f", {n}={row[n]:g}" if isinstance(row[n], float) else f", {n}={row[n]}"
+                    for n in names if row[n] is not None)
+    return f"{row['controller']} at {row['omega_rad_s']:g} rad/s{point}"
+
+
+def _report(result) -> dict:
+    names = [a.name for a in result.plan.axes]
+    return {
+        "out": str(result.out), "ok": result.ok, "n_runs": len(result.rows), "computed": result.computed,
+        "reused": result.reused, "executor": result.executor, "wall_s": round(result.wall_s, 3),
+        "failed": [{"run": _describe(r, names), "key": r["key"], "status": r["status"], "reason": r["reason"]}
+                   for r in result.failed],
+        "above_threshold": [{"run": _describe(r, names), "key": r["key"], "mae_um": r["mae_um"],
+                             "threshold_um": r["threshold_um"]} for r in result.above],
+        "rows": result.rows,
+    }
+
+
+@app.command()
+def compare(
+    config: ConfigArg = None,
+    omega: Annotated[Optional[str], typer.Option(
+        "--omega", "-w", metavar="LIST", help="Angular velocities, rad/s, comma-separated (10,30,50). Default: the config's.",
+        show_default=False)] = None,
+    controllers: Annotated[Optional[str], typer.Option(
+        "--controllers", "-c", metavar="LIST", help="Controllers, comma-separated (emk,observer,proposed). "
+                                    "Default: every gain set of the config.", show_default=False)] = None,
+    duration: Annotated[Optional[float], typer.Option(
+        "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
+        help="Run length, s (0.001..3600). Default: the config's.")] = None,
+    sets: Annotated[Optional[list[str]], typer.Option(
+        "--set", metavar="PATH=V1,V2,...", help="Sweep a config value: PATH=V1,V2,... (proposed.kp=3000,6000 is gains.proposed.kp; "
+                      "any dotted path such as stage.noise_v=0,1e-3). Repeat for a cartesian product.",
+        show_default=False)] = None,
+    scheduler: Annotated[Optional[str], typer.Option(
+        "--scheduler", metavar="WHERE", help="Where runs execute: processes (a local process pool, default), serial, "
+                            "local (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler).",
+        show_default=False)] = None,
+    workers: Annotated[Optional[int], typer.Option(
+        "--workers", min=0, max=1024, metavar="N", help="Worker processes for processes/local (0: one per core).",
+        show_default=False)] = None,
+    traces: Annotated[Optional[str], typer.Option(
+        "--traces", metavar="POLICY", help="Which runs keep their traces in traces.h5: all, none or first:N. "
+                         "Default: all without a sweep, none with one.", show_default=False)] = None,
+    fail_above: Annotated[Optional[float], typer.Option(
+        "--fail-above", callback=bounded("fail-above", "µm", 1e-12, 1e6), metavar="MAE_UM",
+        help="Fail (exit 1) when a run's MAE exceeds this, µm (overrides the config's thresholds).")] = None,
+    hysteresis: Annotated[Optional[Path], typer.Option(
+        "--hysteresis", exists=True, dir_okay=False,
+        help="hysteresis.h5 from `calibrate` for every run. Default: calibrate each stage (cached).")] = None,
+    out: Annotated[Optional[Path], typer.Option(
+        "--out", help="Compare folder: new, empty, or an earlier compare of the same config to resume. "
+                      "Default: runs/<time>-<config>-compare.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the folder written.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print only a JSON summary with every row.")] = False,
+    report: Annotated[bool, typer.Option("--report/--no-report",
+                                         help="Write report.html and figures/ into the folder at the end.")] = True,
+) -> None:
+    """Run every controller at every ω (and sweep point) on the virtual stage; writes traces.h5 and mae.*.
+
+    Resumable: a compare into the folder of an earlier one of the same config
+    computes only the runs that are missing.  Exit code 1 when a run diverged,
+    saturated or exceeded its MAE threshold.
+    """
+    from piezoctl.experiment.compare import prepare, run_compare
+    from piezoctl.experiment.options import with_options
+    from piezoctl.io.rundir import default_run_dir
+    from piezoctl.io.tables import to_text
+
+    progress = None if (quiet or as_json) else _Progress()
+    try:
+        cfg, _ = load(config)
+        cfg, origins = with_options(cfg, omegas=omega, controllers=controllers, duration_s=duration,
+                                    sets=tuple(sets or ()), executor=scheduler, workers=workers,
+                                    traces=traces, fail_above_um=fail_above)
+        plan = prepare(cfg, origins, hysteresis)
+        folder = out or default_run_dir(cfg.source, "compare")
+        result = run_compare(cfg, folder, plan=plan, hysteresis_file=hysteresis, progress=progress)
+    except PiezoctlError as exc:
+        if progress is not None:
+            progress.stop()
+        fail(exc)
+    except KeyboardInterrupt:
+        if progress is not None:
+            progress.stop()
+        typer.echo("interrupted: the finished runs are kept; the same command resumes the compare", err=True)
+        raise typer.Exit(code=130)
+    if progress is not None:
+        progress.stop()
+    if as_json:
+        typer.echo(json.dumps(json.loads(_json_safe(_report(result)))))
+    elif quiet:
+        typer.echo(str(result.out))
+    else:
+        names = [a.name for a in result.plan.axes]
+        how = f"{result.computed} computed on {result.executor}" if result.computed else "none computed"
+        typer.echo(f"compare: {len(result.rows)} runs, {how}, {result.reused} reused from earlier parts, "
+                   f"in {result.wall_s:.1f} s")
+        for t in result.tables:
+            typer.echo("")
+            typer.echo(to_text(t, max_rows=40))
+        if len(result.tables) == 1 and names:
+            typer.echo("(no run at the config's own values: the comparison with the paper is left out)")
+        if result.failed:
+            typer.echo("")
+            typer.echo(f"{len(result.failed)} run(s) failed:")
+            for r in result.failed:
+                typer.echo(f"  {_describe(r, names)}: {r['status']}: {r['reason']}")
+        if result.above:
+            typer.echo("")
+            typer.echo(f"{len(result.above)} run(s) above their MAE threshold:")
+            for r in result.above:
+                typer.echo(f"  {_describe(r, names)}: MAE {r['mae_um']:.4f} µm > {r['threshold_um']:g} µm")
+        typer.echo(f"wrote {result.out} (config.yaml, traces.h5, mae.csv, mae.md, mae.json)")
+    if report:
+        write_report_or_warn(result.out, echo=not (quiet or as_json))
+    if not result.ok:
+        raise typer.Exit(code=1)
+
+
+def _json_safe(data) -> str:
+    from piezoctl.io.parts import json_text
+
+    return json_text(data)

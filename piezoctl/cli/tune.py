@@ -1,0 +1,88 @@
+"""``tune``: search a gain set for the lowest MAE; writes a gain-set file configs can refer to."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+import yaml
+
+from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
+from piezoctl.errors import PiezoctlError
+
+
+@app.command()
+def tune(
+    config: ConfigArg = None,
+    controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Gain set to tune.")] = ControllerName.proposed,
+    budget: Annotated[int, typer.Option("--budget", min=20, max=100000,
+                                        help="Evaluations to spend (each runs one tracking run per ω).")] = 300,
+    omega: Annotated[Optional[str], typer.Option(
+        "--omega", "-w", help="Comma-separated ω to tune for, rad/s. Default: the config's.")] = None,
+    duration: Annotated[Optional[float], typer.Option(
+        "--duration", "-d", callback=bounded("duration", "s", 1e-2, 600.0),
+        help="Run length, s. Default: the config's.")] = None,
+    scheduler: Annotated[str, typer.Option(
+        "--scheduler", help="processes (default), serial, local (a Dask LocalCluster) or tcp://HOST:PORT.")] = "processes",
+    workers: Annotated[int, typer.Option("--workers", min=0, max=1024, help="Worker processes; 0: one per core.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the search.")] = 0,
+    out: OutOpt = None,
+) -> None:
+    """Tune a gain set by differential evolution on the virtual stage, subject to `check` and the amplifier envelope."""
+    from piezoctl.config import gain_set_to_dict
+    from piezoctl.experiment.calibrate import load_or_calibrate
+    from piezoctl.experiment.check import check_gain_set
+    from piezoctl.experiment.executors import make_executor, ordered_map
+    from piezoctl.experiment.options import parse_omegas
+    from piezoctl.experiment.tune import tune as run_tune
+    from piezoctl.io.rundir import default_run_dir, staged_run_dir
+
+    try:
+        cfg, text = load(config)
+        omegas = parse_omegas(omega) if omega else None
+        table, _ = load_or_calibrate(cfg)
+        executor = make_executor(scheduler, workers)
+        try:
+            result = run_tune(cfg, controller.value, table, budget=budget, omegas=omegas, duration_s=duration,
+                              seed=seed, workers=ordered_map(executor))
+        finally:
+            executor.close()
+        tuned_cfg = _with(cfg, result.after)
+        verdict = check_gain_set(tuned_cfg, controller.value)
+        folder = out or default_run_dir(cfg.source, "tune", controller.value)
+        name = f"gains-{controller.value}.yaml"
+        header = "".join([
+            f"# {controller.value} gain set tuned by `piezoctl tune` ({result.evaluations} evaluations)\n",
+            f"# omega_rad_s: {', '.join(f'{w:g}' for w in result.omegas)}\n",
+            f"# MAE before (config's set), um: {', '.join(f'{m:.4f}' for m in result.mae_before_um)}\n",
+            f"# MAE after, um: {', '.join(f'{m:.4f}' for m in result.mae_after_um)}\n",
+            f"# spectral radius {verdict.spectral_radius:.4f} (nominal), "
+            f"{verdict.spectral_radius_true_plant:.4f} (stage's plant)\n",
+            f"# use it in a config as  gains: {{{controller.value}: {name}}}\n",
+        ])
+        body = {"controller": controller.value, **gain_set_to_dict(result.after)}
+        with staged_run_dir(folder) as tmp:
+            (tmp / "config.yaml").write_text(text)
+            (tmp / name).write_text(header + yaml.safe_dump(body, sort_keys=False))
+            (tmp / "tune.json").write_text(json.dumps({
+                "controller": controller.value, "omega_rad_s": list(result.omegas),
+                "evaluations": result.evaluations, "mae_before_um": result.mae_before_um,
+                "mae_after_um": result.mae_after_um, "before": gain_set_to_dict(result.before),
+                "after": gain_set_to_dict(result.after), "spectral_radius": verdict.spectral_radius,
+                "spectral_radius_true_plant": verdict.spectral_radius_true_plant, "stable": verdict.ok,
+            }, indent=2))
+    except PiezoctlError as exc:
+        fail(exc)
+    for w, b, a in zip(result.omegas, result.mae_before_um, result.mae_after_um):
+        typer.echo(f"{controller.value} at {w:g} rad/s: MAE {b:.4f} µm -> {a:.4f} µm")
+    typer.echo(f"tuned set: {', '.join(f'{k} = {v:.6g}' for k, v in gain_set_to_dict(result.after).items() if isinstance(v, float))}")
+    typer.echo(f"check: {'STABLE' if verdict.ok else 'UNSTABLE'}, spectral radius {verdict.spectral_radius:.4f}")
+    typer.echo(f"wrote {Path(folder) / name}")
+
+
+def _with(cfg, gains):
+    import dataclasses
+
+    return dataclasses.replace(cfg, gains={**cfg.gains, gains.controller: gains})

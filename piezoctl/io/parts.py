@@ -1,0 +1,278 @@
+"""A resumable compare folder: one part file per finished run, rebuilt into traces.h5.
+
+Layout of a compare folder::
+
+    DIR/compare.json          what the folder computes (its identity), written first
+    DIR/config.yaml           the resolved config
+    DIR/parts/<key>.json      one finished run: its summary (metrics, status, ...)
+    DIR/parts/<key>.h5        its traces as /runs/<group>, when the run keeps them
+    DIR/traces.h5, mae.*      rebuilt from the parts at the end of every compare
+
+Every file is written atomically: to a hidden temporary name, flushed and
+fsynced, then renamed over its final name (:func:`atomic_write`); part files
+by a background thread, so that waiting for the disk overlaps the runs.  A run is
+complete when its ``.json`` exists; it is written after its ``.h5``.  So a
+compare killed at any instant (``kill -9``) leaves only whole files and
+temporary names, and the next compare into the folder skips the runs that
+finished.  A folder is locked (``flock``) while a compare writes to it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import queue
+import threading
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable
+
+import h5py
+
+from piezoctl import __version__
+from piezoctl.errors import ConfigError, DataError
+
+IDENTITY_FILE = "compare.json"
+_TMP_TAG = ".tmp-"
+
+
+def atomic_write(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` so that ``path`` is always either old or complete.
+
+    The data goes to ``.<name>.tmp-<pid>`` beside it, is fsynced, and is
+    renamed over ``path`` (``os.replace`` is atomic on one file system).
+    """
+    path = Path(path)
+    tmp = path.parent / f".{path.name}{_TMP_TAG}{os.getpid()}"
+    raw = data.encode() if isinstance(data, str) else data
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(raw)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def json_text(data) -> str:
+    """JSON as piezoctl writes it: sorted keys where mappings are, NaN/inf as null."""
+    return json.dumps(_finite(data), indent=1, ensure_ascii=False) + "\n"
+
+
+def _finite(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+class PartStore:
+    """The part files of one compare folder.
+
+    Parameters
+    ----------
+    root : Path
+        The compare folder.
+    identity : dict
+        What this compare computes; a folder made for another identity is refused.
+
+    Raises
+    ------
+    ConfigError
+        ``root`` is a non-empty folder of something else, holds a compare of a
+        different config, or another compare is writing to it.
+    """
+
+    def __init__(self, root: Path, identity: dict) -> None:
+        self.root = Path(root)
+        self.parts = self.root / "parts"
+        self._queue: queue.Queue = queue.Queue(maxsize=64)
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        ident_path = self.root / IDENTITY_FILE
+        if self.root.exists() and not self.root.is_dir():
+            raise ConfigError(f"--out = {self.root} is a file; allowed: a new, empty or compare folder")
+        fresh = not self.root.exists() or not any(self.root.iterdir())
+        if not fresh and not ident_path.exists():
+            raise ConfigError(f"--out = {self.root} already exists and is not empty; allowed: a new or "
+                              "empty folder, or the folder of an earlier compare to resume")
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._lock = open(self.root / ".lock", "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock.close()
+            raise ConfigError(f"--out = {self.root}: another compare is writing to it; "
+                              "allowed: one compare per folder at a time") from None
+        wanted = json.loads(json_text(identity))
+        if ident_path.exists():
+            try:
+                stored = json.loads(ident_path.read_text())
+            except (OSError, ValueError) as exc:
+                self.close()
+                raise DataError(f"{ident_path}: unreadable ({exc}); remove the folder or choose another --out")
+            if stored != wanted:
+                diff = ", ".join(differences(stored, wanted)[:4])
+                self.close()
+                raise ConfigError(f"--out = {self.root} holds a compare of a different config (differs in "
+                                  f"{diff}); allowed: the same config and options to resume it, or a new "
+                                  "or empty folder")
+        self.parts.mkdir(exist_ok=True)
+        for tmp in list(self.root.glob(f".*{_TMP_TAG}*")) + list(self.parts.glob(f".*{_TMP_TAG}*")):
+            tmp.unlink(missing_ok=True)  # left by a compare that was killed
+        if not ident_path.exists():
+            atomic_write(ident_path, json_text(wanted))
+            _fsync_dir(self.root)
+
+    def close(self) -> None:
+        """Write the parts still queued, then release the folder's lock."""
+        if self._thread is not None:
+            self._queue.join()
+        if not self._lock.closed:
+            self._lock.close()
+
+    def __enter__(self) -> "PartStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def done(self, keys: Iterable[str]) -> dict[str, dict]:
+        """The summaries of the finished runs among ``keys`` (a damaged part counts as not finished)."""
+        out = {}
+        for key in keys:
+            path = self.parts / f"{key}.json"
+            if not path.exists():
+                continue
+            try:
+                summary = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            if summary.get("key") != key or (summary.get("traces") and not (self.parts / f"{key}.h5").exists()):
+                continue
+            out[key] = summary
+        return out
+
+    def write(self, summary: dict, h5: bytes | None) -> None:
+        """Record one finished run: its traces first (if any), then its summary.
+
+        The files are written by a background thread, so that waiting for
+        fsync overlaps the computation; :meth:`flush` waits for them.
+        """
+        if self._error is not None:
+            raise self._error
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._writer, name="piezoctl-parts", daemon=True)
+            self._thread.start()
+        record = dict(summary, computed_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                      piezoctl_version=__version__)
+        self._queue.put((record, h5))
+
+    def _writer(self) -> None:
+        while True:
+            record, h5 = self._queue.get()
+            try:
+                if self._error is None:
+                    key = record["key"]
+                    if h5 is not None:
+                        atomic_write(self.parts / f"{key}.h5", h5)
+                    atomic_write(self.parts / f"{key}.json", json_text(record))
+            except BaseException as exc:  # noqa: BLE001  (raised again by flush)
+                self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def flush(self) -> None:
+        """Wait until every part handed to :meth:`write` is on disk.
+
+        Raises
+        ------
+        OSError
+            A part could not be written.
+        """
+        self._queue.join()
+        if self._error is not None:
+            raise self._error
+
+    def write_traces(self, path: Path, summaries: Iterable[dict], *, config_yaml: str,
+                     attrs: dict | None = None) -> int:
+        """Rebuild ``traces.h5`` atomically from the parts with traces; returns the groups written.
+
+        The groups are copied from the part files as they are (no
+        recompression); the root attributes are those of ``simulate``'s
+        traces.h5 with ``kind='compare'``.
+        """
+        path = Path(path)
+        tmp = path.parent / f".{path.name}{_TMP_TAG}{os.getpid()}"
+        n = 0
+        try:
+            with h5py.File(tmp, "w") as f:
+                f.attrs["piezoctl_version"] = __version__
+                f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+                f.attrs["config_yaml"] = config_yaml
+                f.attrs["kind"] = "compare"
+                for k, v in (attrs or {}).items():
+                    f.attrs[k] = v
+                runs = f.create_group("runs")
+                for s in summaries:
+                    if not s.get("traces"):
+                        continue
+                    with h5py.File(self.parts / f"{s['key']}.h5", "r") as src:
+                        src.copy(src["runs"][s["group"]], runs, name=s["group"])
+                    _reattach_scale(runs[s["group"]])
+                    n += 1
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        return n
+
+
+def _reattach_scale(group: h5py.Group) -> None:
+    """Attach ``t`` again as every dataset's dimension scale after a copy between files.
+
+    ``H5Ocopy`` copies the datasets' compressed chunks as they are but not
+    the object references that tie them to their scale.
+    """
+    t = group["t"]
+    if "REFERENCE_LIST" in t.attrs:
+        del t.attrs["REFERENCE_LIST"]
+    for name, ds in group.items():
+        if name == "t":
+            continue
+        if "DIMENSION_LIST" in ds.attrs:
+            del ds.attrs["DIMENSION_LIST"]
+        ds.dims[0].attach_scale(t)
+
+
+def differences(a, b, prefix: str = "") -> list[str]:
+    """Dotted paths where two JSON-like values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in list(a) + [k for k in b if k not in a]:
+            if a.get(k, ...) != b.get(k, ...):
+                out += differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [prefix or "the whole identity"] if a != b else []
