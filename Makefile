@@ -14,10 +14,9 @@ $(BIN)/piezoctl: pyproject.toml
 
 install: $(BIN)/piezoctl
 
-# The main job on the embedded virtual stage: calibrate, then track with the proposed controller.
+# The main job on the embedded virtual stage: the paper's comparison (3 controllers x 3 omega), with its report.
 demo: install
-	$(BIN)/piezoctl calibrate
-	$(BIN)/piezoctl simulate --controller proposed --omega 30
+	$(BIN)/piezoctl compare
 
 test: install
 	$(BIN)/python -m pytest

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import pytest
 
-# Keep the calibration cache of the tests away from the user's.
+# Keep the tests' calibration cache and fault latch away from the user's: a fault latched
+# by a real session must not block the tests, nor a test's fault a real session.
 os.environ.setdefault("PIEZOCTL_CACHE_DIR", tempfile.mkdtemp(prefix="piezoctl-test-cache-"))
+os.environ["PIEZOCTL_STATE_DIR"] = tempfile.mkdtemp(prefix="piezoctl-test-state-")
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper.yaml"

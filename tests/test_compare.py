@@ -301,3 +301,11 @@ def test_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
                "--out", tmp_path / "x")
     assert r.exit_code == 2 and "cannot start or reach the Dask cluster" in r.output
     assert "Traceback" not in r.output
+
+
+def test_compare_runs_the_check_first(tmp_path):
+    literal = PAPER.parent / "paper-literal-kp.yaml"
+    r = invoke("compare", literal, "-c", "proposed,observer", "-w", 30, "-d", 0.2, "--scheduler", "serial",
+               "--out", tmp_path / "lit")
+    assert "warning: proposed is unstable" in r.output and "spectral radius 5.164" in r.output
+    assert "warning: observer" not in r.output

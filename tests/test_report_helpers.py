@@ -98,9 +98,9 @@ def write_track_folder(out: Path, cfg, result, status: str) -> Path:
     out.mkdir(parents=True)
     rng = np.random.default_rng(2)
     n = result.traces["t"].size
-    traces = {**result.traces, "lateness_s": np.abs(rng.normal(5e-6, 3e-6, n)),
-              "compute_s": np.abs(rng.normal(2e-6, 5e-7, n))}
-    units = {**TRACE_UNITS, "lateness_s": "s", "compute_s": "s"}
+    traces = {**result.traces, "lateness": np.abs(rng.normal(5e-6, 3e-6, n)),
+              "compute": np.abs(rng.normal(2e-6, 5e-7, n))}
+    units = {**TRACE_UNITS, "lateness": "s", "compute": "s"}
     write_traces(out / "traces.h5", [(result.name, traces, units, {**result.attrs, **asdict(result.metrics),
                                                                      "device": "mock (test)"})],
                  config_yaml=dump_config(cfg), kind="track")

@@ -85,3 +85,20 @@ def check(
     typer.echo(_verdict(report))
     if not report.ok:
         raise typer.Exit(code=1)
+
+
+def warn_if_unstable(cfg, controller: str) -> bool:
+    """Run ``check`` on one gain set; print one warning line on stderr if it is unstable.
+
+    Returns whether the set passed.  ``simulate`` and ``compare`` warn and run
+    anyway; ``track`` refuses (see :mod:`piezoctl.experiment.session`).
+    """
+    from piezoctl.experiment.check import check_gain_set
+
+    gc = check_gain_set(cfg, controller)
+    if not gc.ok:
+        typer.echo(f"warning: {controller} is unstable at ΔT = {cfg.dt_s:g} s: spectral radius "
+                   f"{format_radius(gc.spectral_radius)} on the nominal model, "
+                   f"{format_radius(gc.spectral_radius_true_plant)} on the stage's plant; "
+                   "running anyway (see `piezoctl check`)", err=True)
+    return gc.ok

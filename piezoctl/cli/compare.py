@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 import typer
 
 from piezoctl.cli.app import ConfigArg, app, bounded, fail, load
+from piezoctl.cli.check import warn_if_unstable
 from piezoctl.cli.simulate import write_report_or_warn
 from piezoctl.errors import PiezoctlError
 
@@ -132,6 +133,9 @@ def compare(
                                     sets=tuple(sets or ()), executor=scheduler, workers=workers,
                                     traces=traces, fail_above_um=fail_above)
         plan = prepare(cfg, origins, hysteresis)
+        if not (quiet or as_json):
+            for name in plan.controllers:  # the config's own gain sets; sweep points are not checked
+                warn_if_unstable(cfg, name)
         folder = out or default_run_dir(cfg.source, "compare")
         result = run_compare(cfg, folder, plan=plan, hysteresis_file=hysteresis, progress=progress)
     except PiezoctlError as exc:

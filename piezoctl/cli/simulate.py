@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
-from piezoctl.cli.check import format_radius
+from piezoctl.cli.check import warn_if_unstable
 from piezoctl.errors import PiezoctlError
 
 
@@ -66,19 +66,13 @@ def simulate(
 ) -> None:
     """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
     from piezoctl.experiment.calibrate import load_or_calibrate
-    from piezoctl.experiment.check import check_gain_set
     from piezoctl.experiment.output import write_tracking_folder
     from piezoctl.experiment.simulate import run_tracking
     from piezoctl.io.rundir import default_run_dir
 
     try:
         cfg, text = load(config)
-        gc = check_gain_set(cfg, controller.value)
-        if not gc.ok:
-            typer.echo(f"warning: {controller.value} is unstable at ΔT = {cfg.dt_s:g} s: spectral radius "
-                       f"{format_radius(gc.spectral_radius)} on the nominal model, "
-                       f"{format_radius(gc.spectral_radius_true_plant)} on the stage's plant; "
-                       "running anyway (see `piezoctl check`)", err=True)
+        warn_if_unstable(cfg, controller.value)
         w = cfg.reference.omega_rad_s[0] if omega is None else omega
         table, origin = load_or_calibrate(cfg, hysteresis)
         result = run_tracking(cfg, controller.value, w, table, duration)

@@ -109,7 +109,7 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
             "Tracking runs", f"tracking-{r.controller}-w{_slug(r.omega_rad_s)}",
             f"{display_name(r.controller)} at {r.omega_rad_s:g} rad/s: reference and output, tracking error, "
             f"control input{parts} (Fig 6, 10-12).", lambda r=r: ft.tracking_figure(r)))
-        if {"lateness_s", "compute_s"} & _dataset_names(r):
+        if set(ft.TIMING_DATASETS) & _dataset_names(r):
             plan.append(PlannedFigure("Tracking runs", f"timing-{r.controller}-w{_slug(r.omega_rad_s)}",
                                       f"Real-time timing of {r.name}: lateness and compute time per sample.",
                                       lambda r=r: ft.timing_figure(r)))

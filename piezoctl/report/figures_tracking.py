@@ -284,6 +284,10 @@ def mae_figure(rows: Sequence[dict], grid_keys: set | None = None, with_paper: b
     return fig
 
 
+#: Per-cycle timing datasets of a hardware session (s), in the names ``track`` and others use.
+TIMING_DATASETS = ("lateness", "lateness_s", "compute", "compute_s")
+
+
 @styled
 def timing_figure(run: TrackingRun) -> Figure:
     """Histograms of a hardware session's sample lateness and compute time (µs).
@@ -291,14 +295,15 @@ def timing_figure(run: TrackingRun) -> Figure:
     Parameters
     ----------
     run : TrackingRun
-        Uses ``lateness_s`` and, where present, ``compute_s`` (s).
+        Uses the lateness and, where present, the compute time (s): ``lateness`` and
+        ``compute`` as ``track`` writes them (or ``lateness_s``/``compute_s``).
 
     Returns
     -------
     Figure
     """
     tr = run.traces
-    keys = [k for k in ("lateness_s", "compute_s") if k in tr]
+    keys = [k for k in TIMING_DATASETS if k in tr]
     fig = new_figure(4.0 * len(keys) + 0.5, 3.6, wspace=0.35)
     axes = np.atleast_1d(fig.subplots(1, len(keys)))
     dt_us = 1e6 * float(run.attrs.get("dt_s", 1e-4))
@@ -307,7 +312,7 @@ def timing_figure(run: TrackingRun) -> Figure:
         v = v[np.isfinite(v)]
         ax.hist(v, bins=60, color="#1f77b4", log=True)
         ax.axvline(dt_us, color="#d62728", lw=1.0, ls="--", label=f"ΔT = {dt_us:g} µs")
-        what = "lateness" if k == "lateness_s" else "compute time"
+        what = "lateness" if k.startswith("lateness") else "compute time"
         ax.set_xlabel(f"{what} per sample (µs)")
         ax.set_ylabel("samples")
         ax.set_title(f"{what}: max {v.max() if v.size else float('nan'):.1f} µs")
