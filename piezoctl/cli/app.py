@@ -59,6 +59,12 @@ def bounded(name: str, unit: str, lo: float, hi: float):
     return check
 
 
+ControllerOpt = Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")]
+OmegaOpt = Annotated[Optional[float], typer.Option(
+    "--omega", "-w", callback=bounded("omega", "rad/s", 1e-3, 1e4),
+    help="Reference angular velocity, rad/s (0.001..10000). Default: the config's first.")]
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"piezoctl {__version__}")

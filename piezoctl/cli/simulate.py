@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
+from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
 from piezoctl.cli.check import warn_if_unstable
 from piezoctl.errors import PiezoctlError
 
@@ -51,10 +51,8 @@ def calibrate(
 @app.command()
 def simulate(
     config: ConfigArg = None,
-    controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")] = ControllerName.proposed,
-    omega: Annotated[Optional[float], typer.Option(
-        "--omega", "-w", callback=bounded("omega", "rad/s", 1e-3, 1e4),
-        help="Reference angular velocity, rad/s (0.001..10000). Default: the config's first.")] = None,
+    controller: ControllerOpt = ControllerName.proposed,
+    omega: OmegaOpt = None,
     duration: Annotated[Optional[float], typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
         help="Run length, s (0.001..3600). Default: the config's.")] = None,

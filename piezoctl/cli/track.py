@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
+from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
 from piezoctl.errors import PiezoctlError
 
 DeviceOpt = Annotated[str, typer.Option(
@@ -19,10 +19,8 @@ DeviceOpt = Annotated[str, typer.Option(
 def track(
     config: ConfigArg = None,
     device: DeviceOpt = "sim",
-    controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")] = ControllerName.proposed,
-    omega: Annotated[Optional[float], typer.Option(
-        "--omega", "-w", callback=bounded("omega", "rad/s", 1e-3, 1e4),
-        help="Reference angular velocity, rad/s (0.001..10000). Default: the config's first.")] = None,
+    controller: ControllerOpt = ControllerName.proposed,
+    omega: OmegaOpt = None,
     duration: Annotated[Optional[float], typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 600.0),
         help="Session length, s (0.001..600). Default: the config's.")] = None,

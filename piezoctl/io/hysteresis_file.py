@@ -54,18 +54,34 @@ def save_hysteresis(path: Path, table: StaticHysteresis, u_loop_v: np.ndarray | 
             tmp.unlink()
 
 
-def load_hysteresis(path: Path) -> StaticHysteresis:
-    """Read a hysteresis table written by :func:`save_hysteresis`."""
+def read_hysteresis_file(path: Path) -> tuple[StaticHysteresis, np.ndarray | None, np.ndarray | None, dict]:
+    """Read a hysteresis file written by :func:`save_hysteresis`, loops included.
+
+    Returns
+    -------
+    table : StaticHysteresis
+    u_loop_v, y_loop_v : ndarray or None
+        The averaged calibration loop (amplifier V, sensor V), where stored.
+    attrs : dict
+        The root attributes as stored (provenance).
+    """
     try:
         with h5py.File(path, "r") as f:
             if "h1" not in f or "a_in_v" not in f.attrs or "a_out_v" not in f.attrs:
                 raise DataError(f"{path}: not a piezoctl hysteresis file (needs /h1, a_in_v, a_out_v)")
             h1 = f["h1"][()]
-            meta = {k[5:]: (v.item() if hasattr(v, "item") else v)
-                    for k, v in f.attrs.items() if k.startswith("meta_")}
-            a_in, a_out = float(f.attrs["a_in_v"]), float(f.attrs["a_out_v"])
+            u = f["u_loop"][()] if "u_loop" in f else None
+            y = f["y_loop"][()] if "y_loop" in f else None
+            attrs = dict(f.attrs)
     except OSError as exc:
         raise DataError(f"{path}: cannot read hysteresis file ({exc})") from None
+    a_in, a_out = float(attrs["a_in_v"]), float(attrs["a_out_v"])
     if h1.ndim != 1 or h1.size < 2 or not np.all(np.isfinite(h1)) or not (a_in > 0 and a_out > 0):
         raise DataError(f"{path}: malformed hysteresis table (h1 shape {h1.shape}, a_in {a_in}, a_out {a_out})")
-    return StaticHysteresis(h1_v=h1, a_in_v=a_in, a_out_v=a_out, meta=meta)
+    meta = {k[5:]: (v.item() if hasattr(v, "item") else v) for k, v in attrs.items() if k.startswith("meta_")}
+    return StaticHysteresis(h1_v=h1, a_in_v=a_in, a_out_v=a_out, meta=meta), u, y, attrs
+
+
+def load_hysteresis(path: Path) -> StaticHysteresis:
+    """Read the table of a hysteresis file written by :func:`save_hysteresis`."""
+    return read_hysteresis_file(path)[0]

@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from piezoctl.errors import DataError
+from piezoctl.io.hysteresis_file import read_hysteresis_file
 from piezoctl.units import UM_PER_V
 
 KNOWN_FILES = ("traces.h5", "hysteresis.h5", "frf.h5")
@@ -231,18 +232,9 @@ def load_traces(path: Path) -> tuple[dict, list[TrackingRun], dict | None]:
 
 def load_hysteresis_data(path: Path) -> HysteresisData:
     """Read hysteresis.h5 (loops are optional: tracking folders store only h1)."""
-    try:
-        with h5py.File(path, "r") as f:
-            if "h1" not in f or "a_in_v" not in f.attrs or "a_out_v" not in f.attrs:
-                raise DataError(f"{path}: not a piezoctl hysteresis file (needs /h1, a_in_v, a_out_v)")
-            h1 = f["h1"][()]
-            ph = f["phase_rad"][()] if "phase_rad" in f else np.arange(h1.size) * (2 * np.pi / h1.size)
-            u = f["u_loop"][()] if "u_loop" in f else None
-            y = f["y_loop"][()] * UM_PER_V if "y_loop" in f else None
-            attrs = _attrs(f)
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read hysteresis file ({exc})") from None
-    return HysteresisData(ph, h1, u, y, float(attrs["a_in_v"]), float(attrs["a_out_v"]), attrs)
+    table, u, y, attrs = read_hysteresis_file(path)
+    return HysteresisData(table.phase_rad, table.h1_v, u, None if y is None else y * UM_PER_V,
+                          table.a_in_v, table.a_out_v, {k: _py(v) for k, v in attrs.items()})
 
 
 def load_frf(path: Path) -> FrfData:
