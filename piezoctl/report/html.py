@@ -106,7 +106,8 @@ def mae_table(rows: Sequence[dict]) -> str:
         u = (f"{_num(r.get('u_min_v'), 3)} .. {_num(r.get('u_max_v'), 3)}"
              if r.get("u_min_v") is not None else "–")
         cls = "" if status in ("ok", "completed") else " class=bad"
-        body.append(f"<tr{cls}><td class=l>{_e(r.get('key', ''))}</td><td class=l>{_e(display_name(c))}</td>"
+        name = r.get("traces_group") or r.get("key", "")  # compare's group name reads better than its hash
+        body.append(f"<tr{cls}><td class=l>{_e(name)}</td><td class=l>{_e(display_name(c))}</td>"
                     f"<td>{w:g}</td><td><b>{_num(mae)}</b></td><td>{_num(sim)}</td><td>{_num(exp)}</td>"
                     f"<td>{_num(ratio, 3)}</td><td>{_num(r.get('rmse_um'))}</td><td>{_num(r.get('max_abs_e_um'))}</td>"
                     f"<td>{_num(r.get('mae_last_period_um'))}</td><td>{u}</td><td class=l>{_e(status)}</td></tr>")
