@@ -7,7 +7,6 @@ import pytest
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
-from piezoctl.config import load_config
 from piezoctl.devices import DeviceError, open_device
 from piezoctl.devices.base import Device, SessionDevice
 from piezoctl.devices.mock import Fault, MockDevice, MockHardware, from_phys, to_phys

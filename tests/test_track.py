@@ -13,7 +13,7 @@ from piezoctl.devices.mock import Fault, MockDevice, MockHardware
 from piezoctl.errors import LimitError
 from piezoctl.experiment.session import read_latch, reset_fault, run_track
 
-from conftest import PAPER, ROOT
+from conftest import PAPER
 
 SLEW_STEP = 1e4 * 1e-4  # default slew limit × ΔT, V
 RAMP_STEP = 100.0 * 1e-4

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from piezoctl.identify.frf import FrequencyResponse
-from piezoctl.identify.model import IdentifyError, TransferModel, denormalise, normalise
+from piezoctl.identify.model import IdentifyError, TransferModel, denormalise
 
 #: Coherence weights are capped here, γ² ≤ 1 − 1e-6, so noise-free data do not divide by zero.
 MAX_COHERENCE = 1.0 - 1e-6

@@ -33,8 +33,12 @@ import numpy as np
 from piezoctl import __version__
 from piezoctl.identify.frf import Recording
 from piezoctl.identify.pipeline import Identification
+from piezoctl.io.traces import stamp_provenance, write_run_group
 
 _OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+_UNITS = {"t": "s", "u": "V", "y": "V"}
+_LONG_NAMES = {"t": "time from the start of the sweep", "u": "amplifier input as applied",
+               "y": "sensor reading (1 V = 10 um)"}
 
 
 def _now() -> str:
@@ -62,20 +66,9 @@ def write_identify_traces(path: Path, rec: Recording, *, config_yaml: str, attrs
         Attributes of ``/identify`` (the excitation and the device).
     """
     with h5py.File(path, "w-") as f:
-        f.attrs["piezoctl_version"] = __version__
-        f.attrs["created_utc"] = _now()
-        f.attrs["config_yaml"] = config_yaml
-        f.attrs["kind"] = "identify"
-        g = f.create_group("identify")
-        g.attrs["dt_s"] = rec.dt_s
-        g.attrs["source"] = rec.source
-        for key, value in attrs.items():
-            g.attrs[key] = value
-        t = _dataset(g, "t", rec.t, "s", "time from the start of the sweep")
-        t.make_scale("t")
-        for name, data, note in (("u", rec.u, "amplifier input as applied"),
-                                 ("y", rec.y, "sensor reading (1 V = 10 um)")):
-            _dataset(g, name, data, "V", note).dims[0].attach_scale(t)
+        stamp_provenance(f, config_yaml=config_yaml, kind="identify")
+        write_run_group(f, "identify", {"t": rec.t, "u": rec.u, "y": rec.y}, _UNITS,
+                        {"dt_s": rec.dt_s, "source": rec.source, **attrs}, long_names=_LONG_NAMES)
 
 
 def summary(ident: Identification, device: str) -> dict:

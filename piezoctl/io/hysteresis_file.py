@@ -12,14 +12,13 @@ Layout::
 from __future__ import annotations
 
 import os
-from datetime import datetime, timezone
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from piezoctl import __version__
 from piezoctl.errors import DataError
+from piezoctl.io.traces import stamp_provenance
 from piezoctl.models.static import StaticHysteresis
 
 
@@ -30,10 +29,7 @@ def save_hysteresis(path: Path, table: StaticHysteresis, u_loop_v: np.ndarray | 
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with h5py.File(tmp, "w") as f:
-            f.attrs["piezoctl_version"] = __version__
-            f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-            f.attrs["a_in_v"] = table.a_in_v
-            f.attrs["a_out_v"] = table.a_out_v
+            stamp_provenance(f, a_in_v=table.a_in_v, a_out_v=table.a_out_v)
             for k, v in table.meta.items():
                 f.attrs[f"meta_{k}"] = v
             ph = f.create_dataset("phase_rad", data=table.phase_rad)

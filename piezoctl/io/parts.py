@@ -33,6 +33,7 @@ import h5py
 
 from piezoctl import __version__
 from piezoctl.errors import ConfigError, DataError
+from piezoctl.io.traces import stamp_provenance
 
 IDENTITY_FILE = "compare.json"
 _TMP_TAG = ".tmp-"
@@ -227,12 +228,7 @@ class PartStore:
         n = 0
         try:
             with h5py.File(tmp, "w") as f:
-                f.attrs["piezoctl_version"] = __version__
-                f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-                f.attrs["config_yaml"] = config_yaml
-                f.attrs["kind"] = "compare"
-                for k, v in (attrs or {}).items():
-                    f.attrs[k] = v
+                stamp_provenance(f, config_yaml=config_yaml, kind="compare", **(attrs or {}))
                 runs = f.create_group("runs")
                 for s in summaries:
                     if not s.get("traces"):

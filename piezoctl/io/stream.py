@@ -22,15 +22,13 @@ from __future__ import annotations
 import mmap
 import os
 import threading
-from datetime import datetime, timezone
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from piezoctl import __version__
 from piezoctl.errors import DataError
-from piezoctl.io.traces import LONG_NAMES
+from piezoctl.io.traces import LONG_NAMES, stamp_provenance
 
 #: Header slots of the shared ring (float64).
 H_N, H_WRITTEN, H_LAST_U, H_PHASE, H_BEAT, H_OVERRUNS, H_RAMP_N = range(7)
@@ -99,8 +97,7 @@ class TraceStream:
         self.path = Path(path)
         self.f = h5py.File(self.path, "w-")
         f = self.f
-        f.attrs.update(piezoctl_version=__version__, config_yaml=config_yaml, kind=kind, status="running",
-                       created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+        stamp_provenance(f, config_yaml=config_yaml, kind=kind, status="running")
         self.g = f.create_group("runs").create_group(group)
         for k, v in attrs.items():
             self.g.attrs[k] = "none" if v is None else v

@@ -42,8 +42,17 @@ def _attr(value):
     return value
 
 
+def stamp_provenance(f: h5py.File, **attrs) -> None:
+    """Root attributes every piezoctl HDF5 file carries: version, creation time, and ``attrs``."""
+    f.attrs["piezoctl_version"] = __version__
+    f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    for k, v in attrs.items():
+        f.attrs[k] = _attr(v)
+
+
 def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarray],
-                    units: Mapping[str, str], attrs: Mapping[str, object]) -> h5py.Group:
+                    units: Mapping[str, str], attrs: Mapping[str, object],
+                    long_names: Mapping[str, str] | None = None) -> h5py.Group:
     """Write one run as a group of 1-D datasets with ``t`` as dimension scale.
 
     Parameters
@@ -58,14 +67,17 @@ def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarr
         Unit of each trace.
     attrs : mapping
         Group attributes.
+    long_names : mapping, optional
+        ``long_name`` of each trace, overriding :data:`LONG_NAMES`.
     """
+    names = {**LONG_NAMES, **(long_names or {})}
     g = parent.create_group(name)
     for k, v in attrs.items():
         g.attrs[k] = _attr(v)
     opts = dict(compression="gzip", compression_opts=4, shuffle=True)
     t = g.create_dataset("t", data=np.asarray(traces["t"], dtype=np.float64), **opts)
     t.attrs["units"] = units["t"]
-    t.attrs["long_name"] = LONG_NAMES["t"]
+    t.attrs["long_name"] = names["t"]
     t.make_scale("t")
     for key, data in traces.items():
         if key == "t":
@@ -75,7 +87,7 @@ def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarr
             raise DataError(f"trace {key} has shape {arr.shape}, t has {t.shape}")
         ds = g.create_dataset(key, data=arr, **opts)
         ds.attrs["units"] = units[key]
-        ds.attrs["long_name"] = LONG_NAMES.get(key, key)
+        ds.attrs["long_name"] = names.get(key, key)
         ds.dims[0].attach_scale(t)
     return g
 
@@ -96,10 +108,7 @@ def write_traces(path: Path, runs: Iterable[tuple[str, Mapping, Mapping, Mapping
         What produced the file (``simulate``, ``compare``, ...).
     """
     with h5py.File(path, "w-") as f:
-        f.attrs["piezoctl_version"] = __version__
-        f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        f.attrs["config_yaml"] = config_yaml
-        f.attrs["kind"] = kind
+        stamp_provenance(f, config_yaml=config_yaml, kind=kind)
         grp = f.create_group("runs")
         for name, traces, units, attrs in runs:
             write_run_group(grp, name, traces, units, attrs)
