@@ -4,8 +4,8 @@ Measures, in one process (``make bench``):
 
 1. piezoctl: a 5-s run (50 000 steps at 1e-4 s) of the proposed controller on
    the default virtual stage at 50 rad/s, noise included, through
-   :func:`~piezoctl.experiment.simulate.run_tracking` (whole run) and through
-   :func:`~piezoctl.experiment.simulate.run_closed_loop` (the fused loop alone);
+   :func:`~piezoctl.sim.tracking.run_tracking` (whole run) and through
+   :func:`~piezoctl.sim.tracking.run_closed_loop` (the fused loop alone);
 2. the same sampled-data loop built the way a python-control user would: the
    true plant from ``c2d(tf2ss(G), 'zoh')``, the amplifier chain with its
    play-operator hysteresis and the controller as discrete ``nlsys`` blocks,
@@ -30,9 +30,9 @@ from piezoctl.config.loader import default_gains  # noqa: E402
 from piezoctl.config.schema import Config  # noqa: E402
 from piezoctl.controllers.composite import make_controller  # noqa: E402
 from piezoctl.experiment.calibrate import calibrate  # noqa: E402
-from piezoctl.experiment.simulate import run_closed_loop, run_tracking  # noqa: E402
 from piezoctl.models.stage import VirtualStage, build_stage_physics  # noqa: E402
 from piezoctl.reference import PeriodicReference  # noqa: E402
+from piezoctl.sim.tracking import run_closed_loop, run_tracking  # noqa: E402
 from piezoctl.units import UM_PER_V  # noqa: E402
 
 OMEGA_RAD_S = 50.0

@@ -34,11 +34,11 @@ from pathlib import Path  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("PIEZOCTL_CACHE_DIR", tempfile.mkdtemp(prefix="piezoctl-bench-cache-"))
 
+from piezoctl.batch.compare import prepare, run_compare  # noqa: E402
+from piezoctl.cli.options import with_options  # noqa: E402
 from piezoctl.config import load_config  # noqa: E402
 from piezoctl.experiment.calibrate import load_or_calibrate  # noqa: E402
-from piezoctl.experiment.compare import prepare, run_compare  # noqa: E402
-from piezoctl.experiment.options import with_options  # noqa: E402
-from piezoctl.experiment.simulate import run_tracking  # noqa: E402
+from piezoctl.sim.tracking import run_tracking  # noqa: E402
 
 REPEATS = 15
 SWEEP_OMEGAS = "10,20,30,40,50"

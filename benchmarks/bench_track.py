@@ -1,7 +1,7 @@
 """Cost of one real-time control step of ``piezoctl track``: controller, guard and recording.
 
 Times, step by step with the monotonic clock, the same operations the loop of
-:mod:`piezoctl.experiment.loop_rt` does between reading the sensor and the next
+:mod:`piezoctl.session.loop` does between reading the sensor and the next
 tick (controller ``step``, the output guard, the watchdog bookkeeping and the
 store into the shared ring), on a recorded sensor trace; and, for reference,
 the whole cycle with the mock device's read and write.  Prints figures and
@@ -22,9 +22,9 @@ from piezoctl.config import load_config  # noqa: E402
 from piezoctl.controllers.composite import make_controller  # noqa: E402
 from piezoctl.devices.guard import OutputGuard, check_limits  # noqa: E402
 from piezoctl.devices.mock import MockDevice, MockHardware  # noqa: E402
-from piezoctl.experiment.loop_rt import COLUMNS  # noqa: E402
 from piezoctl.io.stream import H_LAST_U, H_N, SharedRing  # noqa: E402
 from piezoctl.reference import PeriodicReference  # noqa: E402
+from piezoctl.session.loop import COLUMNS  # noqa: E402
 
 N = 50_000
 CFG = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.yaml")
@@ -68,7 +68,7 @@ def run(with_device: bool) -> np.ndarray:
 
 
 def main() -> None:
-    from piezoctl.experiment.realtime import acquire_realtime
+    from piezoctl.session.realtime import acquire_realtime
 
     print(acquire_realtime(True).line(), "(as the loop process)")
     step = run(False)

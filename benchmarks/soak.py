@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from piezoctl.config import load_config  # noqa: E402
 from piezoctl.experiment.calibrate import calibrate  # noqa: E402
-from piezoctl.experiment.simulate import run_tracking  # noqa: E402
+from piezoctl.sim.tracking import run_tracking  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -20,9 +20,9 @@ Shapes:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -181,7 +181,7 @@ class PeriodicReference:
     omega_rad_s: float
 
     @classmethod
-    def from_config(cls, cfg: ReferenceConfig, omega_rad_s: float) -> "PeriodicReference":
+    def from_config(cls, cfg: ReferenceConfig, omega_rad_s: float) -> PeriodicReference:
         """The configured reference at one angular velocity."""
         return cls(shape_from_config(cfg), um_to_v(cfg.offset_um), um_to_v(cfg.trip_um), float(omega_rad_s))
 

@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import PAPER, ROOT
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
@@ -15,8 +16,6 @@ from piezoctl.config import load_config
 from piezoctl.controllers.analysis import per_sample_matrix, steady_drift_error_v
 from piezoctl.experiment.check import check_config, check_envelope, reference_input_v
 from piezoctl.models.plant import zoh_discretize
-
-from conftest import PAPER, ROOT
 
 LITERAL = ROOT / "configs" / "paper-literal-kp.yaml"
 runner = CliRunner()

@@ -9,12 +9,11 @@ import sys
 import h5py
 import numpy as np
 import pytest
+from conftest import PAPER, ROOT
 from typer.testing import CliRunner
 
 from piezoctl import __version__
 from piezoctl.cli import app
-
-from conftest import PAPER, ROOT
 
 runner = CliRunner()
 

@@ -9,9 +9,9 @@ import pytest
 
 from piezoctl.controllers import make_controller
 from piezoctl.errors import ConfigError, LimitError
-from piezoctl.experiment.simulate import run_closed_loop, run_tracking
 from piezoctl.models.stage import VirtualStage, build_stage_physics
 from piezoctl.reference import PeriodicReference
+from piezoctl.sim.tracking import run_closed_loop, run_tracking
 
 OMEGAS = (10.0, 30.0, 50.0)
 # MAE over the whole 5-s run with sensor noise, µm: what a prototype measured on this

@@ -8,11 +8,10 @@ import re
 import h5py
 import numpy as np
 import pytest
+from conftest import PAPER
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
-
-from conftest import PAPER
 
 runner = CliRunner()
 SWEEP = ("-d", 0.2, "-w", "10,30", "--set", "proposed.kp=3000,6000", "--set", "stage.noise_v=0,1e-3")
@@ -156,11 +155,10 @@ def test_sweep_expands_per_controller(sweep_serial):
 
 def test_swept_values_reach_the_runs(sweep_serial, paper_cfg):
     """A row's MAE is what run_tracking gives on the config with that value written in."""
-    from piezoctl.config import config_to_dict, load_config_text
+    from piezoctl.batch.sweep import with_overrides
+    from piezoctl.config import config_to_dict, dump_config, load_config_text
     from piezoctl.experiment.calibrate import load_or_calibrate
-    from piezoctl.experiment.simulate import run_tracking
-    from piezoctl.config import dump_config
-    from piezoctl.experiment.sweep import with_overrides
+    from piezoctl.sim.tracking import run_tracking
 
     out, _ = sweep_serial
     row = next(r for r in rows_of(out) if r["controller"] == "proposed" and r["proposed.kp"] == 3000.0
@@ -296,7 +294,7 @@ def test_bad_sweep_in_config_names_the_config(tmp_path):
 
 def test_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
     pytest.importorskip("distributed")
-    monkeypatch.setattr("piezoctl.experiment.executors.CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("piezoctl.batch.executors.CONNECT_TIMEOUT_S", 1.0)
     r = invoke("compare", PAPER, "-d", 0.1, "-w", 10, "-c", "emk", "--scheduler", "tcp://127.0.0.1:9",
                "--out", tmp_path / "x")
     assert r.exit_code == 2 and "cannot start or reach the Dask cluster" in r.output

@@ -11,10 +11,9 @@ import sys
 import time
 
 import pytest
+from conftest import PAPER, ROOT
 
 from piezoctl.io.parts import PartStore
-
-from conftest import PAPER, ROOT
 
 N_RUNS = 120
 KP = ",".join(str(3000 + 50 * i) for i in range(N_RUNS))
@@ -94,8 +93,7 @@ def test_partial_and_torn_parts_are_recomputed(tmp_path):
 def test_one_compare_per_folder_at_a_time(tmp_path):
     from piezoctl.errors import ConfigError
 
-    with PartStore(tmp_path / "f", {"config": 1}):
-        with pytest.raises(ConfigError, match="another compare is writing"):
-            PartStore(tmp_path / "f", {"config": 1})
+    with PartStore(tmp_path / "f", {"config": 1}), pytest.raises(ConfigError, match="another compare is writing"):
+        PartStore(tmp_path / "f", {"config": 1})
     with pytest.raises(ConfigError, match=r"different config \(differs in config\)"):
         PartStore(tmp_path / "f", {"config": 2})

@@ -23,8 +23,8 @@ from piezoctl.config import (
     dump_config,
     load_config,
     load_config_text,
+    loader,
 )
-from piezoctl.config import loader
 from piezoctl.config.yamlio import NumberLoader
 from piezoctl.errors import ConfigError, PiezoctlError
 

@@ -34,7 +34,7 @@ def emk_by_hand(x, dx, dxd, ddxd, r):
 def test_emk_step_by_hand():
     c = make_controller(EMK, MODEL, DT, period_s=0.5, feedforward=FF)
     u0 = c.step(*S0, 0.0)
-    assert R0 == pytest.approx(411.0)
+    assert pytest.approx(411.0) == R0
     assert u0 == pytest.approx((5.19e5 * 0.1 + 4130.0 * 2.0 + 30.0 - 90.0 * 411.0) / 5.53e5 - KAPPA * 0.2, rel=1e-12)
     u1 = c.step(*S1, 1.0)
     assert u1 == pytest.approx(emk_by_hand(0.12, DX1, 2.0, 30.0, R1), rel=1e-12)

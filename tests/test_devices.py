@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import PAPER, ROOT
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
 from piezoctl.devices import DeviceError, open_device
 from piezoctl.devices.base import Device, SessionDevice
 from piezoctl.devices.mock import Fault, MockDevice, MockHardware, from_phys, to_phys
-
-from conftest import PAPER, ROOT
 
 runner = CliRunner()
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from piezoctl.config.schema import IdentificationConfig
+from piezoctl.experiment.identify import chirp_phase
 from piezoctl.identify.fit import fit_model
 from piezoctl.identify.frf import Recording, estimate_frf
 from piezoctl.identify.model import IdentifyError, TransferModel, fit_percent
 from piezoctl.identify.pipeline import identify_recording
-from piezoctl.config.schema import IdentificationConfig
-from piezoctl.experiment.identify import chirp_phase
 
 DT = 1e-4
 

@@ -13,7 +13,7 @@ from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers import make_controller
 from piezoctl.controllers.analysis import spectral_radius
 from piezoctl.controllers.pid import imc_gains, notch_coefficients
-from piezoctl.experiment.simulate import run_tracking
+from piezoctl.sim.tracking import run_tracking
 
 MODEL = ModelParams(a1=1650.0, a2=5.19e5, b=5.53e5)
 DT = 1e-4

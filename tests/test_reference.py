@@ -11,8 +11,8 @@ import pytest
 from piezoctl.config import load_config_text
 from piezoctl.errors import ConfigError, DataError
 from piezoctl.experiment.calibrate import calibrate
-from piezoctl.experiment.simulate import run_tracking
 from piezoctl.reference import PeriodicReference, file_shape, sine_shape, triangle_shape
+from piezoctl.sim.tracking import run_tracking
 
 TH = np.linspace(0.0, 4 * np.pi, 400_001)
 
@@ -41,12 +41,12 @@ def test_triangle_is_linear_between_turnarounds():
     frac = 0.1
     s, ds, dds = triangle_shape(frac)(TH)
     w = frac * np.pi
-    ramp = (TH > w / 2) & (TH < np.pi - w / 2)
+    ramp = (w / 2 < TH) & (np.pi - w / 2 > TH)
     slope = 1.0 / (np.pi - w / 2)
     np.testing.assert_allclose(ds[ramp], slope)
     np.testing.assert_allclose(dds[ramp], 0.0)
     # The time spent in turnarounds is the configured fraction of the period.
-    one = TH < 2 * np.pi
+    one = 2 * np.pi > TH
     assert np.mean(dds[one] != 0.0) == pytest.approx(frac, abs=1e-3)
 
 

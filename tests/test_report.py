@@ -9,18 +9,22 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import PAPER, ROOT
+from test_report_helpers import (
+    model_response,
+    tracking_results,
+    write_compare_folder,
+    write_identify_folder,
+    write_track_folder,
+)
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
-from piezoctl.experiment.paper_values import EXPERIMENTAL_MAE_UM
+from piezoctl.paper import EXPERIMENTAL_MAE_UM
 from piezoctl.report import figures_model as fm
 from piezoctl.report import figures_tracking as ft
 from piezoctl.report.loaders import grid_runs, load_run_folder
 from piezoctl.report.openloop import calibration_open_loop, simulate_open_loop
-
-from conftest import PAPER, ROOT
-from test_report_helpers import (model_response, tracking_results, write_compare_folder, write_identify_folder,
-                                 write_track_folder)
 
 runner = CliRunner()
 UNIT = re.compile(r"\((µm|V|s|rad/s|Hz|dB.*|°|µs|–)\)")

@@ -18,11 +18,10 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from test_report_helpers import tracking_results, write_compare_folder
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
-
-from test_report_helpers import tracking_results, write_compare_folder
 
 CHROMIUM = next((p for p in (os.environ.get("CHROMIUM"), shutil.which("chromium"), shutil.which("chromium-browser"),
                              "/usr/bin/chromium") if p and Path(p).is_file()), None)

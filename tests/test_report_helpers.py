@@ -17,9 +17,9 @@ import h5py
 import numpy as np
 
 from piezoctl.config import dump_config
-from piezoctl.experiment.simulate import TRACE_UNITS, run_tracking
 from piezoctl.io.hysteresis_file import save_hysteresis
 from piezoctl.io.traces import write_traces
+from piezoctl.sim.tracking import TRACE_UNITS, run_tracking
 
 
 def tracking_results(cfg, table, controllers, omegas, duration_s):

@@ -7,13 +7,12 @@ from dataclasses import replace
 import h5py
 import numpy as np
 import pytest
+from conftest import PAPER
 
 from piezoctl.config import dump_config, load_config
 from piezoctl.devices.mock import Fault, MockDevice, MockHardware
 from piezoctl.errors import LimitError
-from piezoctl.experiment.session import read_latch, reset_fault, run_track
-
-from conftest import PAPER
+from piezoctl.session.supervisor import read_latch, reset_fault, run_track
 
 SLEW_STEP = 1e4 * 1e-4  # default slew limit × ΔT, V
 RAMP_STEP = 100.0 * 1e-4
@@ -129,7 +128,7 @@ def test_stall_counts_overrun_and_aborts_past_budget(tmp_path):
 def test_mae_reproduces_simulate(tmp_path):
     """Mock without latency vs simulate: same physics, noise and quantization."""
     from piezoctl.experiment.calibrate import load_or_calibrate
-    from piezoctl.experiment.simulate import run_tracking
+    from piezoctl.sim.tracking import run_tracking
 
     cfg = cfg_for(tmp_path, latency_samples=0, settle_s=0.0)
     table, _ = load_or_calibrate(cfg)

@@ -13,11 +13,10 @@ import time
 import h5py
 import numpy as np
 import pytest
+from conftest import PAPER, ROOT
 
 from piezoctl.devices.mock import MockHardware
 from piezoctl.io.stream import read_status, recover
-
-from conftest import PAPER, ROOT
 
 SLEW_STEP = 1.0  # default slew 1e4 V/s × ΔT 1e-4 s, V
 

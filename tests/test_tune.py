@@ -6,14 +6,13 @@ import dataclasses
 import json
 
 import pytest
+from conftest import PAPER
 from typer.testing import CliRunner
 
 from piezoctl.cli import app
 from piezoctl.config import load_config, load_config_text
 from piezoctl.experiment.check import check_gain_set
-from piezoctl.experiment.simulate import run_tracking
-
-from conftest import PAPER
+from piezoctl.sim.tracking import run_tracking
 
 runner = CliRunner()
 

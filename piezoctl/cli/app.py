@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -38,12 +38,12 @@ class ControllerName(str, Enum):
 
 
 ConfigArg = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Argument(help="Experiment config (YAML). Omitted: the paper's set-up on the built-in virtual stage.",
                    show_default=False),
 ]
 OutOpt = Annotated[
-    Optional[Path],
+    Path | None,
     typer.Option("--out", help="Run folder to create (new or empty). Default: runs/<time>-<config>-..."),
 ]
 
@@ -60,7 +60,7 @@ def bounded(name: str, unit: str, lo: float, hi: float):
 
 
 ControllerOpt = Annotated[ControllerName, typer.Option("--controller", "-c", help="Control law.")]
-OmegaOpt = Annotated[Optional[float], typer.Option(
+OmegaOpt = Annotated[float | None, typer.Option(
     "--omega", "-w", callback=bounded("omega", "rad/s", 1e-3, 1e4),
     help="Reference angular velocity, rad/s (0.001..10000). Default: the config's first.")]
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -64,7 +64,7 @@ def _verdict(report) -> str:
 @app.command()
 def check(
     config: ConfigArg = None,
-    controller: Annotated[Optional[ControllerName], typer.Option(
+    controller: Annotated[ControllerName | None, typer.Option(
         "--controller", "-c", help="Check only this gain set. Default: every gain set of the config.")] = None,
 ) -> None:
     """Check each gain set's stability at the config's ΔT and the reference against the amplifier; runs nothing."""
@@ -91,7 +91,7 @@ def warn_if_unstable(cfg, controller: str) -> bool:
     """Run ``check`` on one gain set; print one warning line on stderr if it is unstable.
 
     Returns whether the set passed.  ``simulate`` and ``compare`` warn and run
-    anyway; ``track`` refuses (see :mod:`piezoctl.experiment.session`).
+    anyway; ``track`` refuses (see :mod:`piezoctl.session.supervisor`).
     """
     from piezoctl.experiment.check import check_gain_set
 

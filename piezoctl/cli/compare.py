@@ -6,7 +6,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -30,8 +30,14 @@ class _Progress:
             self.t0 = self.last = now
             if sys.stderr.isatty():
                 from rich.console import Console
-                from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                           TimeElapsedColumn, TimeRemainingColumn)
+                from rich.progress import (
+                    BarColumn,
+                    MofNCompleteColumn,
+                    Progress,
+                    TextColumn,
+                    TimeElapsedColumn,
+                    TimeRemainingColumn,
+                )
 
                 self.bar = Progress(TextColumn("compare"), BarColumn(), MofNCompleteColumn(),
                                     TextColumn("runs"), TimeElapsedColumn(), TextColumn("ETA"),
@@ -78,36 +84,36 @@ def _report(result) -> dict:
 @app.command()
 def compare(
     config: ConfigArg = None,
-    omega: Annotated[Optional[str], typer.Option(
+    omega: Annotated[str | None, typer.Option(
         "--omega", "-w", metavar="LIST", help="Angular velocities, rad/s, comma-separated (10,30,50). Default: the config's.",
         show_default=False)] = None,
-    controllers: Annotated[Optional[str], typer.Option(
+    controllers: Annotated[str | None, typer.Option(
         "--controllers", "-c", metavar="LIST", help="Controllers, comma-separated (emk,observer,proposed). "
                                     "Default: every gain set of the config.", show_default=False)] = None,
-    duration: Annotated[Optional[float], typer.Option(
+    duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
         help="Run length, s (0.001..3600). Default: the config's.")] = None,
-    sets: Annotated[Optional[list[str]], typer.Option(
+    sets: Annotated[list[str] | None, typer.Option(
         "--set", metavar="PATH=V1,V2,...", help="Sweep a config value: PATH=V1,V2,... (proposed.kp=3000,6000 is gains.proposed.kp; "
                       "any dotted path such as stage.noise_v=0,1e-3). Repeat for a cartesian product.",
         show_default=False)] = None,
-    scheduler: Annotated[Optional[str], typer.Option(
+    scheduler: Annotated[str | None, typer.Option(
         "--scheduler", metavar="WHERE", help="Where runs execute: processes (a local process pool, default), serial, "
                             "local (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler).",
         show_default=False)] = None,
-    workers: Annotated[Optional[int], typer.Option(
+    workers: Annotated[int | None, typer.Option(
         "--workers", min=0, max=1024, metavar="N", help="Worker processes for processes/local (0: one per core).",
         show_default=False)] = None,
-    traces: Annotated[Optional[str], typer.Option(
+    traces: Annotated[str | None, typer.Option(
         "--traces", metavar="POLICY", help="Which runs keep their traces in traces.h5: all, none or first:N. "
                          "Default: all without a sweep, none with one.", show_default=False)] = None,
-    fail_above: Annotated[Optional[float], typer.Option(
+    fail_above: Annotated[float | None, typer.Option(
         "--fail-above", callback=bounded("fail-above", "µm", 1e-12, 1e6), metavar="MAE_UM",
         help="Fail (exit 1) when a run's MAE exceeds this, µm (overrides the config's thresholds).")] = None,
-    hysteresis: Annotated[Optional[Path], typer.Option(
+    hysteresis: Annotated[Path | None, typer.Option(
         "--hysteresis", exists=True, dir_okay=False,
         help="hysteresis.h5 from `calibrate` for every run. Default: calibrate each stage (cached).")] = None,
-    out: Annotated[Optional[Path], typer.Option(
+    out: Annotated[Path | None, typer.Option(
         "--out", help="Compare folder: new, empty, or an earlier compare of the same config to resume. "
                       "Default: runs/<time>-<config>-compare.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the folder written.")] = False,
@@ -121,8 +127,8 @@ def compare(
     computes only the runs that are missing.  Exit code 1 when a run diverged,
     saturated or exceeded its MAE threshold.
     """
-    from piezoctl.experiment.compare import prepare, run_compare
-    from piezoctl.experiment.options import with_options
+    from piezoctl.batch.compare import prepare, run_compare
+    from piezoctl.cli.options import with_options
     from piezoctl.io.rundir import default_run_dir
     from piezoctl.io.tables import to_text
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -28,21 +28,21 @@ def _delay(value: str | None):
 @app.command()
 def identify(
     config: ConfigArg = None,
-    device: Annotated[Optional[str], typer.Option(
+    device: Annotated[str | None, typer.Option(
         "--device", help="Device to drive: sim (the virtual stage, default), mock, comedi:/dev/comediN.")] = None,
-    data: Annotated[Optional[Path], typer.Option(
+    data: Annotated[Path | None, typer.Option(
         "--data", help="Fit a recording instead of running the experiment: HDF5 (traces.h5 of identify, or "
                        "datasets t, u, y), CSV with a header t,u,y, or MATLAB .mat (v4-v7.3) with variables "
                        "t, u, y. t in s (or t_ms, or a scalar dt), u in V, y in sensor V (or y_um in µm).")] = None,
-    order: Annotated[Optional[int], typer.Option(
+    order: Annotated[int | None, typer.Option(
         "--order", callback=bounded("order", "poles", 1, 12), help="Number of poles (2: eq 4).")] = None,
-    zeros: Annotated[Optional[int], typer.Option(
+    zeros: Annotated[int | None, typer.Option(
         "--zeros", callback=bounded("zeros", "zeros", 0, 11), help="Number of zeros (< order).")] = None,
-    delay: Annotated[Optional[str], typer.Option(
+    delay: Annotated[str | None, typer.Option(
         "--delay", callback=_delay, help="Input delay in s (fixed), or 'fit' to estimate it. Default: the config's.")] = None,
-    band: Annotated[Optional[tuple[float, float]], typer.Option(
+    band: Annotated[tuple[float, float] | None, typer.Option(
         "--band", help="Sweep and fit band LO HI, Hz. Default: the config's (1 2000).")] = None,
-    duration: Annotated[Optional[float], typer.Option(
+    duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 0.01, 3600.0),
         help="Sweep length, s (0.01..3600). Default: the config's (20).")] = None,
     out: OutOpt = None,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -53,10 +53,10 @@ def simulate(
     config: ConfigArg = None,
     controller: ControllerOpt = ControllerName.proposed,
     omega: OmegaOpt = None,
-    duration: Annotated[Optional[float], typer.Option(
+    duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
         help="Run length, s (0.001..3600). Default: the config's.")] = None,
-    hysteresis: Annotated[Optional[Path], typer.Option("--hysteresis", exists=True, dir_okay=False,
+    hysteresis: Annotated[Path | None, typer.Option("--hysteresis", exists=True, dir_okay=False,
                                                        help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
     out: OutOpt = None,
     report: Annotated[bool, typer.Option("--report/--no-report",
@@ -64,9 +64,9 @@ def simulate(
 ) -> None:
     """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
     from piezoctl.experiment.calibrate import load_or_calibrate
-    from piezoctl.experiment.output import write_tracking_folder
-    from piezoctl.experiment.simulate import run_tracking
     from piezoctl.io.rundir import default_run_dir
+    from piezoctl.sim.run_folder import write_tracking_folder
+    from piezoctl.sim.tracking import run_tracking
 
     try:
         cfg, text = load(config)

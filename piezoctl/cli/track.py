@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -21,23 +21,23 @@ def track(
     device: DeviceOpt = "sim",
     controller: ControllerOpt = ControllerName.proposed,
     omega: OmegaOpt = None,
-    duration: Annotated[Optional[float], typer.Option(
+    duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 600.0),
         help="Session length, s (0.001..600). Default: the config's.")] = None,
-    hysteresis: Annotated[Optional[Path], typer.Option(
+    hysteresis: Annotated[Path | None, typer.Option(
         "--hysteresis", exists=True, dir_okay=False,
         help="hysteresis.h5 from `calibrate`. Default: the virtual stage's calibration (cached) for sim "
              "and mock, none for comedi.")] = None,
-    overrun_budget: Annotated[Optional[int], typer.Option(
+    overrun_budget: Annotated[int | None, typer.Option(
         "--overrun-budget", min=0, help="Overruns allowed after the start-up grace. Default: device.overrun_budget.")] = None,
     reset_fault: Annotated[bool, typer.Option("--reset-fault", help="Clear a latched fault first.")] = False,
     out: OutOpt = None,
 ) -> None:
     """Run a closed-loop tracking session in real time at ΔT; streams traces.h5 and prints a timing summary."""
     from piezoctl.experiment.calibrate import load_or_calibrate
-    from piezoctl.experiment.session import reset_fault as clear_fault
-    from piezoctl.experiment.session import run_track
     from piezoctl.io.rundir import default_run_dir
+    from piezoctl.session.supervisor import reset_fault as clear_fault
+    from piezoctl.session.supervisor import run_track
 
     try:
         cfg, text = load(config)
@@ -83,7 +83,7 @@ def track(
 @app.command()
 def reset(config: ConfigArg = None) -> None:
     """Clear a latched fault so that the next session may start (prints what was latched)."""
-    from piezoctl.experiment.session import latch_path, reset_fault
+    from piezoctl.session.supervisor import latch_path, reset_fault
 
     try:
         cfg, _ = load(config)

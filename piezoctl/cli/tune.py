@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 import yaml
@@ -19,9 +19,9 @@ def tune(
     controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Gain set to tune.")] = ControllerName.proposed,
     budget: Annotated[int, typer.Option("--budget", min=20, max=100000,
                                         help="Evaluations to spend (each runs one tracking run per ω).")] = 300,
-    omega: Annotated[Optional[str], typer.Option(
+    omega: Annotated[str | None, typer.Option(
         "--omega", "-w", help="Comma-separated ω to tune for, rad/s. Default: the config's.")] = None,
-    duration: Annotated[Optional[float], typer.Option(
+    duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-2, 600.0),
         help="Run length, s. Default: the config's.")] = None,
     scheduler: Annotated[str, typer.Option(
@@ -31,12 +31,12 @@ def tune(
     out: OutOpt = None,
 ) -> None:
     """Tune a gain set by differential evolution on the virtual stage, subject to `check` and the amplifier envelope."""
+    from piezoctl.batch.executors import make_executor, ordered_map
+    from piezoctl.batch.tune import tune as run_tune
+    from piezoctl.cli.options import parse_omegas
     from piezoctl.config import gain_set_to_dict
     from piezoctl.experiment.calibrate import load_or_calibrate
     from piezoctl.experiment.check import check_gain_set
-    from piezoctl.experiment.executors import make_executor, ordered_map
-    from piezoctl.experiment.options import parse_omegas
-    from piezoctl.experiment.tune import tune as run_tune
     from piezoctl.io.rundir import default_run_dir, staged_run_dir
 
     try:

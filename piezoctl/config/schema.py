@@ -274,9 +274,9 @@ class Config:
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     stage: StageConfig = field(default_factory=StageConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
-    device: "DeviceConfig" = field(default_factory=lambda: DeviceConfig())
-    identification: "IdentificationConfig" = field(default_factory=lambda: IdentificationConfig())
-    compare: "CompareConfig" = field(default_factory=lambda: CompareConfig())
+    device: DeviceConfig = field(default_factory=lambda: DeviceConfig())
+    identification: IdentificationConfig = field(default_factory=lambda: IdentificationConfig())
+    compare: CompareConfig = field(default_factory=lambda: CompareConfig())
     source: str | None = None
     text: str = ""
 

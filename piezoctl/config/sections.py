@@ -91,7 +91,7 @@ def _compare(section: Section | None):
     """The ``compare:`` section (:class:`~piezoctl.config.schema.CompareConfig`).
 
     The sweep's paths and values are checked against the rest of the config
-    when a compare is planned (:mod:`piezoctl.experiment.sweep`); here only
+    when a compare is planned (:mod:`piezoctl.batch.sweep`); here only
     their shape: a mapping of dotted paths to non-empty lists.
     """
     import re

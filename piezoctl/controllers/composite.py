@@ -14,8 +14,27 @@ from scipy.signal import firwin
 
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.law import (
-    C_A1, C_A2, C_ALPHA, C_B, C_DT, C_K1, C_KAPPA, C_KP, C_KQ, C_LAM, C_N, C_QM, C_RHO,
-    N_CTRL_PARAMS, N_CTRL_STATE, PARTS, S_K, S_XPREV, S_Z, composite_step, memory_length,
+    C_A1,
+    C_A2,
+    C_ALPHA,
+    C_B,
+    C_DT,
+    C_K1,
+    C_KAPPA,
+    C_KP,
+    C_KQ,
+    C_LAM,
+    C_N,
+    C_QM,
+    C_RHO,
+    N_CTRL_PARAMS,
+    N_CTRL_STATE,
+    PARTS,
+    S_K,
+    S_XPREV,
+    S_Z,
+    composite_step,
+    memory_length,
 )
 from piezoctl.errors import ConfigError
 from piezoctl.models.static import StaticHysteresis
@@ -52,7 +71,7 @@ class CompositeController:
     """
 
     kernel = staticmethod(composite_step)
-    kernel_id = 0  # piezoctl.experiment.loop.KERNEL_COMPOSITE
+    kernel_id = 0  # piezoctl.sim.loop.KERNEL_COMPOSITE
 
     def __init__(
         self,

@@ -114,7 +114,7 @@ class PIDController:
     name = "pid"
     part_names = ("u1", "u2")
     kernel = staticmethod(pid_step)
-    kernel_id = 1  # piezoctl.experiment.loop.KERNEL_PID
+    kernel_id = 1  # piezoctl.sim.loop.KERNEL_PID
 
     def __init__(self, gains: GainSet, model: ModelParams, dt_s: float, period_s: float,
                  feedforward: StaticHysteresis | None = None, u_limits_v: tuple[float, float] = (-2.0, 12.0)):

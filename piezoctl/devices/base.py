@@ -13,8 +13,9 @@ Physics and controllers know nothing of devices; experiments take a device.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -124,7 +125,7 @@ class SessionDevice(Device, Protocol):
 
 
 #: Device kinds by name: factory(cfg, address) -> Device.  Backends register here.
-REGISTRY: dict[str, Callable[["Config", str], Device]] = {}
+REGISTRY: dict[str, Callable[[Config, str], Device]] = {}
 
 
 def register(kind: str):
@@ -137,7 +138,7 @@ def register(kind: str):
     return deco
 
 
-def open_device(spec: str, cfg: "Config") -> Device:
+def open_device(spec: str, cfg: Config) -> Device:
     """Make the device named by ``spec`` (``sim``, ``mock``, ``comedi:/dev/comedi0``).
 
     The device is returned closed; use it as ``with contextlib.closing(...)``

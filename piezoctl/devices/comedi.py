@@ -83,7 +83,7 @@ class Conversion:
         c.comedi_set_global_oor_behavior(c.COMEDI_OOR_NUMBER)
 
     @classmethod
-    def of_range(cls, lo_v: float, hi_v: float, maxdata: int) -> "Conversion":
+    def of_range(cls, lo_v: float, hi_v: float, maxdata: int) -> Conversion:
         """A conversion over a range given by hand (tests, no card)."""
         c = import_comedi()
         rng = c.comedi_range()

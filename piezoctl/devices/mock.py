@@ -140,7 +140,7 @@ class MockHardware:
 class MockOutput:
     """An output-only handle on the mock's AO (for the supervisor after the loop died)."""
 
-    def __init__(self, dev: "MockDevice"):
+    def __init__(self, dev: MockDevice):
         self.dev = dev
 
     def write_v(self, u_v: float) -> float:

@@ -1,1 +1,1 @@
-"""Experiments: calibration and closed-loop tracking on a stage."""
+"""Single experiments on any device: calibration (eq 5-7), identification and the stability check."""

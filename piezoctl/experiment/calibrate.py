@@ -28,10 +28,10 @@ from scipy.ndimage import uniform_filter1d
 from scipy.signal import lfilter
 
 from piezoctl.config.schema import Config
-from piezoctl.errors import DataError, SimulationError
-from piezoctl.io.hysteresis_file import load_hysteresis, save_hysteresis
 from piezoctl.devices.base import Device
 from piezoctl.devices.sim import make_sim
+from piezoctl.errors import DataError, SimulationError
+from piezoctl.io.hysteresis_file import load_hysteresis, save_hysteresis
 from piezoctl.models.static import StaticHysteresis
 from piezoctl.reference import TWO_PI, shape_from_config
 from piezoctl.units import UM_PER_V, um_to_v

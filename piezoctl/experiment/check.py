@@ -17,8 +17,8 @@ It computes and returns dataclasses; printing them is the CLI's job.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 

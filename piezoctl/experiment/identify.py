@@ -26,9 +26,9 @@ import numpy as np
 from piezoctl.config.schema import Config, IdentificationConfig
 from piezoctl.devices.base import Device
 from piezoctl.errors import LimitError
+from piezoctl.experiment.identify_files import model_yaml, write_frf, write_identify_traces
 from piezoctl.identify.frf import Recording
 from piezoctl.identify.pipeline import Identification, identify_recording
-from piezoctl.identify.store import model_yaml, write_frf, write_identify_traces
 from piezoctl.io.rundir import staged_run_dir
 
 #: Length of each raised-cosine ramp of the set-up, s.

@@ -6,6 +6,7 @@
 * :mod:`~piezoctl.identify.model`: transfer-function models, their exact sampled
   form (fractional input delay included) and MATLAB's fit percentage;
 * :mod:`~piezoctl.identify.pipeline`: recording → :class:`Identification`;
-* :mod:`~piezoctl.identify.datafile` / :mod:`~piezoctl.identify.store`: reading
-  recordings (HDF5, CSV, .mat) and writing traces.h5, frf.h5 and model.yaml.
+* :mod:`~piezoctl.identify.datafile`: reading
+  recordings (HDF5, CSV, .mat); the run folder is written by
+  :mod:`piezoctl.experiment.identify_files`.
 """

@@ -66,7 +66,7 @@ class TransferModel:
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
-    def second_order(cls, a1: float, a2: float, b: float, delay_s: float = 0.0) -> "TransferModel":
+    def second_order(cls, a1: float, a2: float, b: float, delay_s: float = 0.0) -> TransferModel:
         """Eq (4): ``b / (s^2 + a1 s + a2)`` with an optional delay (s)."""
         return cls(np.array([float(b)]), np.array([1.0, float(a1), float(a2)]), float(delay_s))
 
@@ -110,7 +110,7 @@ class TransferModel:
 
     # -- sampled behaviour -------------------------------------------------
 
-    def sampled(self, dt_s: float) -> "SampledModel":
+    def sampled(self, dt_s: float) -> SampledModel:
         """The exact ZOH equivalent at ΔT = ``dt_s`` s (cached)."""
         key = float(dt_s)
         if key not in self._cache:

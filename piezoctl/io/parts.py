@@ -25,9 +25,9 @@ import math
 import os
 import queue
 import threading
+from collections.abc import Iterable
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable
 
 import h5py
 
@@ -152,7 +152,7 @@ class PartStore:
         if not self._lock.closed:
             self._lock.close()
 
-    def __enter__(self) -> "PartStore":
+    def __enter__(self) -> PartStore:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -14,9 +14,9 @@ shuffle, so MATLAB's ``h5read`` and xarray (h5netcdf) open it directly.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import h5py
 import numpy as np

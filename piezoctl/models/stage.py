@@ -13,7 +13,7 @@ Signal chain per sample k (positions in sensor volts, 1 V = 10 µm):
 
 All physics is passed in (:class:`StagePhysics`); :func:`build_stage_physics`
 makes it from a config.  The per-sample kernels are numba functions so that
-the closed loop of :mod:`piezoctl.experiment.loop` compiles as a whole.
+the closed loop of :mod:`piezoctl.sim.loop` compiles as a whole.
 """
 
 from __future__ import annotations
@@ -206,7 +206,7 @@ class VirtualStage:
     -----
     ``read_v`` returns the ADC reading at the current sample; ``write_v``
     applies a command for one sample and advances time.  The fused loops in
-    :mod:`piezoctl.experiment.loop` use the same kernels without the Python
+    :mod:`piezoctl.sim.loop` use the same kernels without the Python
     overhead.
     """
 

@@ -80,6 +80,6 @@ class StaticHysteresis:
         return out
 
     @classmethod
-    def none(cls) -> "StaticHysteresis":
+    def none(cls) -> StaticHysteresis:
         """No feedforward: H ≡ 0."""
         return cls(h1_v=np.zeros(1), a_in_v=0.0, a_out_v=1.0, meta={"kind": "none"})

@@ -13,9 +13,9 @@ import base64
 import io
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from piezoctl.errors import DataError
 from piezoctl.report import figures_model as fm

@@ -7,7 +7,7 @@ Every function takes data objects from :mod:`piezoctl.report.loaders` (or
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from matplotlib.figure import Figure

@@ -7,17 +7,16 @@ Every function takes data objects from :mod:`piezoctl.report.loaders` (or
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
+from piezoctl.paper import paper_mae_um
 from piezoctl.report.loaders import TrackingRun
 from piezoctl.report.openloop import OpenLoop
-from piezoctl.experiment.paper_values import paper_mae_um
-from piezoctl.report.style import (COLORS, E_LABEL, T_LABEL, U_LABEL, X_LABEL, color, display_name,
-                                   new_figure, styled)
+from piezoctl.report.style import COLORS, E_LABEL, T_LABEL, U_LABEL, X_LABEL, color, display_name, new_figure, styled
 
 PART_LABELS = {"u1": "$u_1$ state feedback (eq 19)", "u2": "$u_2$ hysteresis feedforward (eq 20)",
                "u3": "$u_3$ repetitive learning (eq 21)"}

@@ -7,13 +7,13 @@ a ``data:`` URI, and also linked to its file in ``figures/`` for print.
 from __future__ import annotations
 
 import html
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from typing import Sequence
 
 from piezoctl import __version__
+from piezoctl.paper import paper_mae_um
 from piezoctl.report.loaders import RunFolder
-from piezoctl.experiment.paper_values import paper_mae_um
 from piezoctl.report.style import display_name
 
 CSS = """

@@ -13,7 +13,7 @@ import matplotlib
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from piezoctl.experiment.paper_values import PAPER_NAMES as NAMES
+from piezoctl.paper import PAPER_NAMES as NAMES
 
 #: rcParams for every report figure: 9-10 pt text at print size, 1.2 pt lines.
 STYLE = {

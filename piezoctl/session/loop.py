@@ -19,8 +19,8 @@ import numpy as np
 
 from piezoctl.devices.base import DeviceError
 from piezoctl.devices.guard import OutputFault, OutputGuard
-from piezoctl.experiment.realtime import Pacer
 from piezoctl.io.stream import H_BEAT, H_LAST_U, H_N, H_OVERRUNS, H_PHASE, H_WRITTEN, SharedRing
+from piezoctl.session.realtime import Pacer
 from piezoctl.units import UM_PER_V
 
 #: Ring columns, in order.

@@ -1,9 +1,9 @@
 """The paper's comparison as a parallel, resumable sweep (``piezoctl compare``).
 
-:func:`run_compare` plans the runs (:mod:`piezoctl.experiment.sweep`),
+:func:`run_compare` plans the runs (:mod:`piezoctl.batch.sweep`),
 calibrates the static hysteresis once per distinct stage in the parent,
 skips the runs whose part file already exists in the folder, computes the
-rest on an executor (:mod:`piezoctl.experiment.executors`) writing one part
+rest on an executor (:mod:`piezoctl.batch.executors`) writing one part
 file per finished run (:mod:`piezoctl.io.parts`), and finally rebuilds
 ``traces.h5`` and the MAE tables ``mae.csv``, ``mae.md`` and ``mae.json``
 from the parts.  The tables are laid out here (:func:`layout_table`,
@@ -15,16 +15,16 @@ from __future__ import annotations
 import hashlib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 from piezoctl import __version__
+from piezoctl.batch.sweep import Plan, build_axes, plan_compare
 from piezoctl.config import Config, config_to_dict, dump_config
-from piezoctl.experiment.paper_values import PAPER_NAMES, SOURCES, paper_mae_um, paper_ratio
-from piezoctl.experiment.sweep import Plan, build_axes, plan_compare
 from piezoctl.io.parts import PartStore, atomic_write
 from piezoctl.io.tables import Table, write_tables
+from piezoctl.paper import PAPER_NAMES, SOURCES, paper_mae_um, paper_ratio
 
 METRICS = ("mae_um", "rmse_um", "max_abs_e_um", "mae_last_period_um", "u_min_v", "u_max_v")
 #: Largest chunk of runs one task carries.
@@ -130,8 +130,8 @@ def _tables(plan: Plan, keys: set[str], hysteresis_file: Path | None, ex) -> dic
     Tables in the calibration cache are read here; when several are missing,
     they are calibrated on the executor (and cached by its workers).
     """
+    from piezoctl.batch.executors import SerialExecutor, calibrate_one
     from piezoctl.experiment.calibrate import calibration_key, default_cache_dir, load_or_calibrate
-    from piezoctl.experiment.executors import SerialExecutor, calibrate_one
 
     if hysteresis_file is not None:
         return {"file": load_or_calibrate(plan.table_configs["file"], hysteresis_file)}
@@ -158,7 +158,7 @@ def _chunks(specs: list, workers: int) -> list[list]:
 def _execute(todo: list, store: PartStore, hysteresis_file: Path | None, plan: Plan, executor_name: str,
              workers: int, progress: Callable[[int, int], None] | None) -> str:
     """Compute ``todo`` on the executor, writing each finished run's part file; returns its name."""
-    from piezoctl.experiment.executors import DaskExecutor, ProcessExecutor, make_executor, run_chunk, warm_up
+    from piezoctl.batch.executors import DaskExecutor, ProcessExecutor, make_executor, run_chunk, warm_up
 
     if executor_name == "processes":  # forked workers inherit the kernels the parent loaded
         for c in dict.fromkeys(s.controller for s in todo):

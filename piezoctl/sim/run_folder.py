@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Sequence
 
-from piezoctl.experiment.simulate import TRACE_UNITS, TrackingResult
 from piezoctl.io.hysteresis_file import save_hysteresis
 from piezoctl.io.rundir import staged_run_dir
 from piezoctl.io.traces import write_traces
 from piezoctl.models.static import StaticHysteresis
+from piezoctl.sim.tracking import TRACE_UNITS, TrackingResult
 
 
 def write_tracking_folder(final_dir: Path, config_yaml: str, results: Sequence[TrackingResult], *,

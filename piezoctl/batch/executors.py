@@ -1,7 +1,7 @@
 """Where a compare's runs execute: in this process, a local process pool, or a Dask cluster.
 
 Workers only compute.  :func:`run_chunk` runs a list of
-:class:`~piezoctl.experiment.sweep.RunSpec` and returns one :class:`Outcome`
+:class:`~piezoctl.batch.sweep.RunSpec` and returns one :class:`Outcome`
 each: a summary (metrics, status) and, for a run that keeps its traces, the
 bytes of a small HDF5 file holding its ``/runs/<group>`` (compressed in the
 worker, so the parent only writes bytes).  The parent writes every part file,
@@ -24,14 +24,13 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
-from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
 from piezoctl.errors import PiezoctlError, SimulationError
-
 
 #: How long to try to reach a Dask scheduler, s.
 CONNECT_TIMEOUT_S = 10.0
@@ -80,7 +79,7 @@ def feedforward_attr(origin: str) -> str:
 
 def run_one(spec, table, origin: str = "") -> Outcome:
     """Run one spec on the virtual stage and summarise it (never raises for a failed run)."""
-    from piezoctl.experiment.simulate import TRACE_UNITS, run_tracking
+    from piezoctl.sim.tracking import TRACE_UNITS, run_tracking
 
     t0 = time.perf_counter()
     summary = {"key": spec.key, "index": spec.index, "controller": spec.controller,

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable, Iterable
 
 import numpy as np
 from scipy.optimize import differential_evolution
@@ -24,8 +24,8 @@ from piezoctl.config.loader import gain_set
 from piezoctl.config.schema import Config, GainSet
 from piezoctl.errors import ConfigError, PiezoctlError
 from piezoctl.experiment.check import check_gain_set
-from piezoctl.experiment.simulate import run_tracking
 from piezoctl.models.static import StaticHysteresis
+from piezoctl.sim.tracking import run_tracking
 
 #: Tuned parameters and their search bounds per controller (GainSet field, lo, hi), searched in log10.
 SPACES: dict[str, tuple[tuple[str, float, float], ...]] = {

@@ -4,7 +4,7 @@ A session has two processes:
 
 * the **loop process** (forked) owns the device: it gets SCHED_FIFO, a CPU,
   mlockall and a frozen GC where permitted, and runs
-  :func:`piezoctl.experiment.loop_rt.run_loop`; SIGINT, SIGTERM and SIGHUP
+  :func:`piezoctl.session.loop.run_loop`; SIGINT, SIGTERM and SIGHUP
   stop it, after which it ramps the output to the safe voltage;
 * the **supervisor** (the calling process) streams the trace to HDF5 from a
   writer thread, forwards stop signals to the loop process and, if that
@@ -39,11 +39,11 @@ from piezoctl.devices.base import DeviceError, open_device
 from piezoctl.devices.guard import GuardLimits, OutputGuard, check_limits
 from piezoctl.errors import ConfigError, LimitError
 from piezoctl.experiment.check import check_gain_set
-from piezoctl.experiment.loop_rt import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, Stop, ramp_out, run_loop
-from piezoctl.experiment.realtime import Pacer, acquire_realtime, loop_cpu
-from piezoctl.experiment.simulate import TRACE_UNITS, TrackingMetrics
 from piezoctl.io.stream import H_BEAT, H_LAST_U, H_RAMP_N, SharedRing, StreamWriter, TraceStream, mark_status
 from piezoctl.reference import PeriodicReference
+from piezoctl.session.loop import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, Stop, ramp_out, run_loop
+from piezoctl.session.realtime import Pacer, acquire_realtime, loop_cpu
+from piezoctl.sim.tracking import TRACE_UNITS, TrackingMetrics
 from piezoctl.units import UM_PER_V, um_to_v
 
 UNITS = {**TRACE_UNITS, "u_out": "V", "t_wall": "s", "lateness": "s", "compute": "s"}

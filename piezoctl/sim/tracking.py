@@ -16,10 +16,10 @@ from piezoctl.config.schema import Config
 from piezoctl.controllers.composite import make_controller
 from piezoctl.controllers.law import PARTS
 from piezoctl.errors import ConfigError, SimulationError
-from piezoctl.experiment.loop import closed_loop
 from piezoctl.models.stage import VirtualStage, build_stage_physics
 from piezoctl.models.static import StaticHysteresis
 from piezoctl.reference import PeriodicReference, ReferenceSamples
+from piezoctl.sim.loop import closed_loop
 from piezoctl.units import UM_PER_V
 
 #: Units of each trace, as written to HDF5.
@@ -41,7 +41,7 @@ class TrackingMetrics:
     u_max_v: float
 
     @classmethod
-    def compute(cls, e_um: np.ndarray, u_v: np.ndarray, period_samples: float) -> "TrackingMetrics":
+    def compute(cls, e_um: np.ndarray, u_v: np.ndarray, period_samples: float) -> TrackingMetrics:
         """Statistics of the error ``e_um`` (µm) and the input ``u_v`` (V)."""
         n_last = max(1, min(e_um.size, int(round(period_samples))))
         ae = np.abs(e_um)

@@ -1,0 +1,1 @@
+"""Batch work: compare sweeps, their plans, executors and gain tuning."""
