@@ -43,3 +43,10 @@ class SimulationError(PiezoctlError, RuntimeError):
 
 class DataError(PiezoctlError, ValueError):
     """A data file (traces, hysteresis table) is missing or malformed."""
+
+
+class StorageError(PiezoctlError, OSError):
+    """An output could not be written (disk full, read-only, no such folder, ...).
+
+    The message names the path and the cause; nothing already written was changed.
+    """

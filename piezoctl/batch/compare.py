@@ -16,7 +16,7 @@ import hashlib
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from piezoctl import __version__
@@ -52,6 +52,8 @@ class CompareResult:
         Wall time of the compare, s.
     tables : list of Table
         Table 2's layout and, where the plan has the config's own values, the paper comparison.
+    notes : list of str
+        One line per damaged part file found and computed again.
     """
 
     out: Path
@@ -63,6 +65,7 @@ class CompareResult:
     executor: str
     wall_s: float
     tables: list[Table]
+    notes: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> list[dict]:
@@ -250,8 +253,9 @@ def run_compare(cfg: Config, out: Path, *, plan: Plan | None = None, hysteresis_
         runs_table = Table(columns, [[r[c] for c in columns] for r in rows], title="All runs")
         write_tables(out, "mae", columns, runs_table.rows, [*tables_out, runs_table], document)
         _copy_hysteresis(cfg, hysteresis_file, out / "hysteresis.h5")
+        notes = [f"note: damaged part recomputed: {d}" for d in store.damaged]
     return CompareResult(out, plan, rows, columns, len(plan.specs) - reused, reused, name,
-                         time.perf_counter() - t0, tables_out)
+                         time.perf_counter() - t0, tables_out, notes)
 
 
 def _copy_hysteresis(cfg: Config, hysteresis_file: Path | None, dest: Path) -> None:

@@ -155,6 +155,8 @@ def compare(
         raise typer.Exit(code=130)
     if progress is not None:
         progress.stop()
+    for note in result.notes:
+        typer.echo(note, err=True)
     if as_json:
         typer.echo(json.dumps(json.loads(_json_safe(_report(result)))))
     elif quiet:

@@ -22,9 +22,11 @@ def calibrate(
     """Calibrate the static hysteresis (eq 5-7) with a 1 rad/s open-loop loop; writes hysteresis.h5."""
     from piezoctl.experiment.calibrate import calibrate as run_calibration
     from piezoctl.io.hysteresis_file import save_hysteresis
-    from piezoctl.io.rundir import default_run_dir, staged_run_dir
+    from piezoctl.io.rundir import check_new_dir, default_run_dir, staged_run_dir
 
     try:
+        if out is not None:
+            check_new_dir(out)  # before calibrating: a bad --out costs nothing
         cfg, text = load(config)
         if device == "sim":
             result = run_calibration(cfg)
@@ -56,29 +58,38 @@ def simulate(
     duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
         help="Run length, s (0.001..3600). Default: the config's.")] = None,
-    hysteresis: Annotated[Path | None, typer.Option("--hysteresis", exists=True, dir_okay=False,
-                                                       help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
+    hysteresis: Annotated[Path | None, typer.Option(
+        "--hysteresis", exists=True, dir_okay=False,
+        help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
     out: OutOpt = None,
     report: Annotated[bool, typer.Option("--report/--no-report",
                                          help="Write report.html and figures/ into the run folder.")] = True,
 ) -> None:
     """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
     from piezoctl.experiment.calibrate import load_or_calibrate
-    from piezoctl.io.rundir import default_run_dir
+    from piezoctl.io.rundir import check_new_dir, default_run_dir
     from piezoctl.sim.run_folder import write_tracking_folder
     from piezoctl.sim.tracking import run_tracking
 
+    target: Path | None = out  # where the run goes, once known (for the Ctrl-C message)
     try:
+        if out is not None:
+            check_new_dir(out)  # before computing: a bad --out costs nothing
         cfg, text = load(config)
         warn_if_unstable(cfg, controller.value)
         w = cfg.reference.omega_rad_s[0] if omega is None else omega
         table, origin = load_or_calibrate(cfg, hysteresis)
         result = run_tracking(cfg, controller.value, w, table, duration)
-        folder = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
+        folder = target = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
         write_tracking_folder(folder, text, [result], kind="simulate", hysteresis=table,
                               extra_attrs={"feedforward": origin})
     except PiezoctlError as exc:
         fail(exc)
+    except KeyboardInterrupt:
+        kept = target is not None and (target / "traces.h5").exists()
+        typer.echo(f"interrupted: {target} was written whole" if kept else
+                   "interrupted: nothing was written", err=True)
+        raise typer.Exit(code=130) from None
     m = result.metrics
     typer.echo(f"{controller.value} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
                f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "

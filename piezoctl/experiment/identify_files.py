@@ -18,7 +18,9 @@
     /  attrs: a1, a2, b, a1_se, a2_se, b_se, delay_s, order, fit_percent,
               worst_coherence, band_lo_hz, band_hi_hz, device (+ zeros, num, den, ...)
 
-All datasets carry a ``units`` attribute and are gzip- and shuffle-compressed.
+All datasets carry a ``units`` attribute and are written with
+:data:`~piezoctl.io.hdf5.DATASET_OPTIONS` (gzip, shuffle, fletcher32), built in
+memory and written atomically (:func:`~piezoctl.io.hdf5.h5_writer`).
 ``model.yaml`` is a model file a config can refer to (``model: model.yaml``).
 """
 
@@ -27,15 +29,15 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from piezoctl import __version__
 from piezoctl.identify.frf import Recording
 from piezoctl.identify.pipeline import Identification
+from piezoctl.io.hdf5 import DATASET_OPTIONS, h5_writer
 from piezoctl.io.traces import stamp_provenance, write_run_group
 
-_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+_OPTS = DATASET_OPTIONS
 _UNITS = {"t": "s", "u": "V", "y": "V"}
 _LONG_NAMES = {"t": "time from the start of the sweep", "u": "amplifier input as applied",
                "y": "sensor reading (1 V = 10 um)"}
@@ -65,7 +67,7 @@ def write_identify_traces(path: Path, rec: Recording, *, config_yaml: str, attrs
     attrs : dict
         Attributes of ``/identify`` (the excitation and the device).
     """
-    with h5py.File(path, "w-") as f:
+    with h5_writer(path) as f:
         stamp_provenance(f, config_yaml=config_yaml, kind="identify")
         write_run_group(f, "identify", {"t": rec.t, "u": rec.u, "y": rec.y}, _UNITS,
                         {"dt_s": rec.dt_s, "source": rec.source, **attrs}, long_names=_LONG_NAMES)
@@ -90,7 +92,7 @@ def write_frf(path: Path, ident: Identification, device: str) -> None:
     """Write ``frf.h5``: measured H1, coherence and the fitted model's response (see module doc)."""
     frf = ident.frf
     fit = ident.fit.model.zoh_response(frf.freq_hz, frf.dt_s)
-    with h5py.File(path, "w-") as f:
+    with h5_writer(path) as f:
         f.attrs["piezoctl_version"] = __version__
         f.attrs["created_utc"] = _now()
         for key, value in summary(ident, device).items():

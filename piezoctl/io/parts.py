@@ -15,14 +15,20 @@ complete when its ``.json`` exists; it is written after its ``.h5``.  So a
 compare killed at any instant (``kill -9``) leaves only whole files and
 temporary names, and the next compare into the folder skips the runs that
 finished.  A folder is locked (``flock``) while a compare writes to it.
+
+What is written is checksummed: a summary carries the SHA-256 of its own
+JSON (``summary_sha256``) and of its ``.h5`` (``h5_sha256``).  A part that is
+truncated, empty, bit-flipped or not a JSON object counts as not finished:
+it is set aside (:attr:`PartStore.damaged` says which) and the run computed
+again, so a rebuilt ``traces.h5`` never holds a damaged group.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import math
-import os
 import queue
 import threading
 from collections.abc import Iterable
@@ -33,43 +39,17 @@ import h5py
 
 from piezoctl import __version__
 from piezoctl.errors import ConfigError, DataError
+from piezoctl.io.atomic import TMP_TAG, atomic_write, fsync_dir, make_dirs, storage_error
+from piezoctl.io.hdf5 import h5_writer
 from piezoctl.io.traces import stamp_provenance
 
 IDENTITY_FILE = "compare.json"
-_TMP_TAG = ".tmp-"
-
-
-def atomic_write(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` so that ``path`` is always either old or complete.
-
-    The data goes to ``.<name>.tmp-<pid>`` beside it, is fsynced, and is
-    renamed over ``path`` (``os.replace`` is atomic on one file system).
-    """
-    path = Path(path)
-    tmp = path.parent / f".{path.name}{_TMP_TAG}{os.getpid()}"
-    raw = data.encode() if isinstance(data, str) else data
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+_TMP_TAG = TMP_TAG
+#: Summary field holding the SHA-256 of the summary itself (the JSON without this field).
+SUMMARY_DIGEST = "summary_sha256"
+#: Summary field holding the SHA-256 of the run's part .h5 file.
+H5_DIGEST = "h5_sha256"
+__all__ = ["IDENTITY_FILE", "PartStore", "atomic_write", "differences", "json_text"]
 
 
 def json_text(data) -> str:
@@ -111,14 +91,25 @@ class PartStore:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         ident_path = self.root / IDENTITY_FILE
+        #: Part files found damaged by :meth:`done` (and removed), with why.
+        self.damaged: list[str] = []
+        for parent in self.root.parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise ConfigError(f"--out = {self.root}: {parent} is a file, not a folder; "
+                                      "allowed: a new, empty or compare folder")
+                break
         if self.root.exists() and not self.root.is_dir():
             raise ConfigError(f"--out = {self.root} is a file; allowed: a new, empty or compare folder")
         fresh = not self.root.exists() or not any(self.root.iterdir())
         if not fresh and not ident_path.exists():
             raise ConfigError(f"--out = {self.root} already exists and is not empty; allowed: a new or "
                               "empty folder, or the folder of an earlier compare to resume")
-        self.root.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.root / ".lock", "w")
+        make_dirs(self.root)
+        try:
+            self._lock = open(self.root / ".lock", "w")  # noqa: SIM115  (held until close())
+        except OSError as exc:
+            raise storage_error(exc, self.root / ".lock") from None
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -131,19 +122,24 @@ class PartStore:
                 stored = json.loads(ident_path.read_text())
             except (OSError, ValueError) as exc:
                 self.close()
-                raise DataError(f"{ident_path}: unreadable ({exc}); remove the folder or choose another --out")
+                raise DataError(f"{ident_path}: unreadable ({exc}); remove the folder or choose another "
+                                "--out") from None
             if stored != wanted:
                 diff = ", ".join(differences(stored, wanted)[:4])
                 self.close()
                 raise ConfigError(f"--out = {self.root} holds a compare of a different config (differs in "
                                   f"{diff}); allowed: the same config and options to resume it, or a new "
                                   "or empty folder")
-        self.parts.mkdir(exist_ok=True)
-        for tmp in list(self.root.glob(f".*{_TMP_TAG}*")) + list(self.parts.glob(f".*{_TMP_TAG}*")):
-            tmp.unlink(missing_ok=True)  # left by a compare that was killed
-        if not ident_path.exists():
-            atomic_write(ident_path, json_text(wanted))
-            _fsync_dir(self.root)
+        try:
+            make_dirs(self.parts)
+            for tmp in list(self.root.glob(f".*{_TMP_TAG}*")) + list(self.parts.glob(f".*{_TMP_TAG}*")):
+                tmp.unlink(missing_ok=True)  # left by a compare that was killed (we hold the lock)
+            if not ident_path.exists():
+                atomic_write(ident_path, json_text(wanted))
+                fsync_dir(self.root)
+        except OSError as exc:
+            self.close()
+            raise storage_error(exc, self.parts) from None
 
     def close(self) -> None:
         """Write the parts still queued, then release the folder's lock."""
@@ -159,20 +155,46 @@ class PartStore:
         self.close()
 
     def done(self, keys: Iterable[str]) -> dict[str, dict]:
-        """The summaries of the finished runs among ``keys`` (a damaged part counts as not finished)."""
+        """The summaries of the finished runs among ``keys``.
+
+        A damaged part (see the module doc) counts as not finished: its files
+        are removed, so the run is computed again, and :attr:`damaged` names it.
+        """
         out = {}
         for key in keys:
             path = self.parts / f"{key}.json"
             if not path.exists():
                 continue
-            try:
-                summary = json.loads(path.read_text())
-            except (OSError, ValueError):
+            why = self._check(key, path)
+            if why:
+                self.damaged.append(f"{path}: {why}")
+                for p in (path, self.parts / f"{key}.h5"):
+                    p.unlink(missing_ok=True)
                 continue
-            if summary.get("key") != key or (summary.get("traces") and not (self.parts / f"{key}.h5").exists()):
-                continue
-            out[key] = summary
+            out[key] = json.loads(path.read_text())
         return out
+
+    def _check(self, key: str, path: Path) -> str:
+        """Why the part ``key`` is damaged, or '' when it is whole."""
+        try:
+            summary = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            return f"unreadable ({type(exc).__name__})"
+        if not isinstance(summary, dict):
+            return f"not a JSON object (a {type(summary).__name__})"
+        if summary.get("key") != key:
+            return f"holds key {str(summary.get('key'))[:40]!r}, not {key!r}"
+        if summary.get(SUMMARY_DIGEST) != _summary_digest(summary):
+            return "summary checksum mismatch"
+        if summary.get("traces"):
+            h5 = self.parts / f"{key}.h5"
+            try:
+                digest = hashlib.sha256(h5.read_bytes()).hexdigest()
+            except OSError as exc:
+                return f"its traces {h5.name} are unreadable ({exc.strerror or exc})"
+            if digest != summary.get(H5_DIGEST):
+                return f"its traces {h5.name} fail their checksum"
+        return ""
 
     def write(self, summary: dict, h5: bytes | None) -> None:
         """Record one finished run: its traces first (if any), then its summary.
@@ -197,6 +219,8 @@ class PartStore:
                     key = record["key"]
                     if h5 is not None:
                         atomic_write(self.parts / f"{key}.h5", h5)
+                        record[H5_DIGEST] = hashlib.sha256(h5).hexdigest()
+                    record[SUMMARY_DIGEST] = _summary_digest(record)
                     atomic_write(self.parts / f"{key}.json", json_text(record))
             except BaseException as exc:  # noqa: BLE001  (raised again by flush)
                 self._error = exc
@@ -208,8 +232,8 @@ class PartStore:
 
         Raises
         ------
-        OSError
-            A part could not be written.
+        StorageError
+            A part could not be written (one line: the path and the cause).
         """
         self._queue.join()
         if self._error is not None:
@@ -223,27 +247,24 @@ class PartStore:
         recompression); the root attributes are those of ``simulate``'s
         traces.h5 with ``kind='compare'``.
         """
-        path = Path(path)
-        tmp = path.parent / f".{path.name}{_TMP_TAG}{os.getpid()}"
         n = 0
-        try:
-            with h5py.File(tmp, "w") as f:
-                stamp_provenance(f, config_yaml=config_yaml, kind="compare", **(attrs or {}))
-                runs = f.create_group("runs")
-                for s in summaries:
-                    if not s.get("traces"):
-                        continue
-                    with h5py.File(self.parts / f"{s['key']}.h5", "r") as src:
-                        src.copy(src["runs"][s["group"]], runs, name=s["group"])
-                    _reattach_scale(runs[s["group"]])
-                    n += 1
-            with open(tmp, "rb") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        with h5_writer(Path(path)) as f:
+            stamp_provenance(f, config_yaml=config_yaml, kind="compare", **(attrs or {}))
+            runs = f.create_group("runs")
+            for s in summaries:
+                if not s.get("traces"):
+                    continue
+                with h5py.File(self.parts / f"{s['key']}.h5", "r") as src:
+                    src.copy(src["runs"][s["group"]], runs, name=s["group"])
+                _reattach_scale(runs[s["group"]])
+                n += 1
         return n
+
+
+def _summary_digest(summary: dict) -> str:
+    """SHA-256 of a summary as written (its JSON text), without its own digest field."""
+    body = {k: v for k, v in summary.items() if k != SUMMARY_DIGEST}
+    return hashlib.sha256(json_text(body).encode()).hexdigest()
 
 
 def _reattach_scale(group: h5py.Group) -> None:

@@ -1,24 +1,24 @@
-"""Run folders that are never left half-written under their final name.
+"""Run folders: their default names, and writing them whole (see :mod:`piezoctl.io.atomic`).
 
 A run is written into a hidden staging folder beside its destination and
 renamed into place only when everything in it is complete (``os.rename`` of a
-folder is atomic on one file system).  If the run fails, the staging folder
-is removed and nothing that existed before is touched.
+folder is atomic on one file system).  If the run fails or is interrupted, the
+staging folder is removed and nothing that existed before is touched; staging
+folders left by a killed run are swept by the next run into the same parent.
 """
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
-from piezoctl.errors import ConfigError
+from piezoctl.io.atomic import check_new_dir, staged_dir
 
 DEFAULT_RUNS_ROOT = Path("runs")
+#: ``staged_run_dir(final)``: yield a staging folder that becomes ``final`` (see :func:`staged_dir`).
+staged_run_dir = staged_dir
+__all__ = ["DEFAULT_RUNS_ROOT", "check_new_dir", "default_run_dir", "staged_run_dir"]
 
 
 def default_run_dir(config_path: str | None, *parts: str, root: Path = DEFAULT_RUNS_ROOT) -> Path:
@@ -33,33 +33,3 @@ def default_run_dir(config_path: str | None, *parts: str, root: Path = DEFAULT_R
         i += 1
     return candidate
 
-
-@contextmanager
-def staged_run_dir(final: Path) -> Iterator[Path]:
-    """Yield a staging folder that becomes ``final`` when the block succeeds.
-
-    Raises
-    ------
-    ConfigError
-        ``final`` exists and is not an empty folder.
-    """
-    final = Path(final)
-    if final.exists() and (not final.is_dir() or any(final.iterdir())):
-        raise ConfigError(f"--out = {final} already exists and is not empty; allowed: a new or empty folder")
-    final.parent.mkdir(parents=True, exist_ok=True)
-    stage = final.parent / f".{final.name}.partial-{os.getpid()}"
-    if stage.exists():
-        shutil.rmtree(stage)
-    stage.mkdir()
-    try:
-        yield stage
-        for f in stage.rglob("*"):
-            if f.is_file():
-                with open(f, "rb") as fh:
-                    os.fsync(fh.fileno())
-        if final.exists():
-            final.rmdir()
-        os.rename(stage, final)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise

@@ -81,7 +81,7 @@ def to_text(table: Table, max_rows: int | None = None) -> str:
                                                           for r in shown) for i in range(len(widths))]
 
     def line(cells: Sequence[str]) -> str:
-        parts = [c.rjust(w) if r else c.ljust(w) for c, w, r in zip(cells, widths, right)]
+        parts = [c.rjust(w) if r else c.ljust(w) for c, w, r in zip(cells, widths, right, strict=True)]
         return "  ".join(parts).rstrip()
 
     out = [table.title] if table.title else []

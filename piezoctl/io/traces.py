@@ -8,8 +8,11 @@ Layout of ``traces.h5``::
     /runs/<name>/x_d, x, e 1-D, um, t attached as dimension 0
     /runs/<name>/u, ...    1-D, V (and u1, u2, u3, d_hat, f_hat where present)
 
-Every dataset carries a ``units`` attribute and is written with gzip and
-shuffle, so MATLAB's ``h5read`` and xarray (h5netcdf) open it directly.
+Every dataset carries a ``units`` attribute and is written with gzip, shuffle
+and a fletcher32 checksum (:data:`~piezoctl.io.hdf5.DATASET_OPTIONS`), so
+MATLAB's ``h5read`` and xarray (h5netcdf) open it directly and a damaged
+chunk is an error on read.  The file is built in memory and written
+atomically (:func:`~piezoctl.io.hdf5.h5_writer`).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 
 from piezoctl import __version__
 from piezoctl.errors import DataError
+from piezoctl.io.hdf5 import DATASET_OPTIONS, h5_writer
 
 LONG_NAMES = {
     "t": "time", "x_d": "reference position", "x": "measured position", "e": "tracking error x - x_d",
@@ -74,7 +78,7 @@ def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarr
     g = parent.create_group(name)
     for k, v in attrs.items():
         g.attrs[k] = _attr(v)
-    opts = dict(compression="gzip", compression_opts=4, shuffle=True)
+    opts = DATASET_OPTIONS
     t = g.create_dataset("t", data=np.asarray(traces["t"], dtype=np.float64), **opts)
     t.attrs["units"] = units["t"]
     t.attrs["long_name"] = names["t"]
@@ -99,7 +103,7 @@ def write_traces(path: Path, runs: Iterable[tuple[str, Mapping, Mapping, Mapping
     Parameters
     ----------
     path : Path
-        File to create (must not exist).
+        File to write (replaced atomically; its folder must exist).
     runs : iterable of (name, traces, units, attrs)
         One entry per run, see :func:`write_run_group`.
     config_yaml : str
@@ -107,27 +111,9 @@ def write_traces(path: Path, runs: Iterable[tuple[str, Mapping, Mapping, Mapping
     kind : str
         What produced the file (``simulate``, ``compare``, ...).
     """
-    with h5py.File(path, "w-") as f:
+    with h5_writer(Path(path)) as f:
         stamp_provenance(f, config_yaml=config_yaml, kind=kind)
         grp = f.create_group("runs")
         for name, traces, units, attrs in runs:
             write_run_group(grp, name, traces, units, attrs)
 
-
-def read_run(path: Path, name: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
-    """Read one run's traces and attributes (the only run if ``name`` is None)."""
-    try:
-        with h5py.File(path, "r") as f:
-            runs = f.get("runs")
-            if runs is None or not len(runs):
-                raise DataError(f"{path}: no runs under /runs")
-            if name is None:
-                if len(runs) != 1:
-                    raise DataError(f"{path}: holds {len(runs)} runs; name one of {', '.join(runs)}")
-                name = next(iter(runs))
-            if name not in runs:
-                raise DataError(f"{path}: no run {name!r}; allowed: {', '.join(runs)}")
-            g = runs[name]
-            return {k: g[k][()] for k in g}, dict(g.attrs)
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read HDF5 traces ({exc})") from None
