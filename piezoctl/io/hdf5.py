@@ -10,9 +10,12 @@
   :func:`~piezoctl.io.atomic.atomic_write`.  The HDF5 library never sees the
   disk, so a full or read-only disk is an ordinary ``OSError`` (one line), never
   a crash inside the library, and the destination is either old or complete.
-* :func:`content_digest`: a SHA-256 of every dataset and attribute of a file,
-  for small files whose every byte matters (``hysteresis.h5``): stored as the
-  root attribute ``content_sha256`` and checked on read.
+* Every file starts with a 512-byte HDF5 user block (which HDF5 readers skip)
+  holding ``piezoctl sha256 <hex>``: the SHA-256 of the rest of the file.
+  :func:`open_verified` checks it *before* the HDF5 library parses a byte, so
+  a damaged file is one line naming it, never a crash or a hang inside the
+  library (a flipped metadata byte can make HDF5 loop forever), and never a
+  silently different number.
 """
 
 from __future__ import annotations
@@ -24,18 +27,18 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
-import numpy as np
 
+from piezoctl.errors import DataError
 from piezoctl.io.atomic import atomic_write
 
 #: Options of every dataset piezoctl writes.
 DATASET_OPTIONS: dict = {"compression": "gzip", "compression_opts": 4, "shuffle": True, "fletcher32": True}
 #: File format bounds: HDF5 1.8 (checksummed metadata).
 LIBVER = ("v108", "v108")
-#: Root attribute holding :func:`content_digest`.
-DIGEST_ATTR = "content_sha256"
-#: Attributes left out of the digest: object references, which a copy between files rewrites.
-_NOT_DIGESTED = {DIGEST_ATTR, "DIMENSION_LIST", "REFERENCE_LIST"}
+#: Size of the user block that holds the checksum, bytes.
+USERBLOCK = 512
+#: How the user block starts.
+MAGIC = b"piezoctl sha256 "
 
 
 @contextmanager
@@ -55,36 +58,39 @@ def h5_writer(path: Path, *, shown: Path | None = None) -> Iterator[h5py.File]:
         The bytes could not be written (``path`` is unchanged).
     """
     buf = io.BytesIO()
-    with h5py.File(buf, "w", libver=LIBVER) as f:
+    with h5py.File(buf, "w", libver=LIBVER, userblock_size=USERBLOCK) as f:
         yield f
-    atomic_write(Path(path), buf.getbuffer(), shown=shown)
+    view = buf.getbuffer()
+    header = MAGIC + hashlib.sha256(view[USERBLOCK:]).hexdigest().encode() + b"\n"
+    view[:len(header)] = header
+    atomic_write(Path(path), view, shown=shown)
+    del view
 
 
-def _canonical(value) -> bytes:
-    if isinstance(value, bytes):
-        return b"b" + value
-    if isinstance(value, str):
-        return b"s" + value.encode("utf-8", "surrogatepass")
-    arr = np.asarray(value)
-    if arr.dtype.kind in "OUS":
-        return b"o" + repr(arr.tolist()).encode("utf-8", "surrogatepass")
-    return arr.dtype.str.encode() + repr(arr.shape).encode() + np.ascontiguousarray(arr).tobytes()
+def verified_bytes(path: Path, what: str = "file") -> bytes:
+    """The bytes of an HDF5 file piezoctl wrote, its checksum verified.
 
+    A file without the user block (written by another program, or by piezoctl
+    before the checksum) is returned as it is.
 
-def content_digest(f: h5py.File) -> str:
-    """SHA-256 (hex) of every object's name, attributes and data in ``f``, in name order.
-
-    Raises whatever h5py raises for a damaged file (``OSError``, ``ValueError``, ...).
+    Raises
+    ------
+    DataError
+        The file cannot be read, or its checksum fails (``what`` names it).
     """
-    h = hashlib.sha256()
-    names: list[str] = []
-    f.visit(names.append)
-    for name in [""] + sorted(names):
-        obj = f[name] if name else f
-        h.update(b"\0name:" + name.encode())
-        for key in sorted(obj.attrs):
-            if key not in _NOT_DIGESTED:
-                h.update(b"\0attr:" + key.encode() + b"=" + _canonical(obj.attrs[key]))
-        if isinstance(obj, h5py.Dataset):
-            h.update(b"\0data:" + _canonical(obj[()]))
-    return h.hexdigest()
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    if raw.startswith(MAGIC):
+        stored = raw[len(MAGIC):len(MAGIC) + 64]
+        if hashlib.sha256(memoryview(raw)[USERBLOCK:]).hexdigest().encode() != stored:
+            raise DataError(f"{path}: damaged {what} (checksum mismatch: the file changed after "
+                            "piezoctl wrote it)")
+    return raw
+
+
+def open_verified(path: Path, what: str = "file") -> h5py.File:
+    """Open an HDF5 file for reading (from memory) after :func:`verified_bytes`."""
+    return h5py.File(io.BytesIO(verified_bytes(path, what)), "r")
+

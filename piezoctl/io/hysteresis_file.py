@@ -8,11 +8,10 @@ Layout::
     /u_loop      (M,) V     averaged calibration input
     /y_loop      (M,) V     averaged calibration output (sensor V; 1 V = 10 µm)
 
-Datasets carry fletcher32 checksums and the root attribute ``content_sha256``
-is a digest of every dataset and attribute (:func:`~piezoctl.io.hdf5.content_digest`):
-a file with a flipped bit anywhere that matters is refused with one line
-naming it, never used with different numbers.  Files from versions before
-the digest are read with the checks HDF5 itself makes.
+The file carries a SHA-256 of its bytes (:func:`~piezoctl.io.hdf5.h5_writer`)
+and its datasets fletcher32 checksums: a file with a flipped bit is refused
+with one line naming it, never used with different numbers.  Files from
+versions before the checksum are read with the checks HDF5 itself makes.
 """
 
 from __future__ import annotations
@@ -23,7 +22,7 @@ import numpy as np
 
 from piezoctl.errors import DataError
 from piezoctl.io.atomic import sweep_stale
-from piezoctl.io.hdf5 import DATASET_OPTIONS, DIGEST_ATTR, content_digest, h5_writer
+from piezoctl.io.hdf5 import DATASET_OPTIONS, h5_writer, open_verified
 from piezoctl.io.traces import stamp_provenance
 from piezoctl.models.static import StaticHysteresis
 
@@ -55,19 +54,12 @@ def save_hysteresis(path: Path, table: StaticHysteresis, u_loop_v: np.ndarray | 
             ds.attrs["units"] = "V"
             ds.attrs["long_name"] = note
             ds.dims[0].attach_scale(ph)
-        f.attrs[DIGEST_ATTR] = content_digest(f)
 
 
 def _read(path: Path):
-    import h5py
-
-    with h5py.File(path, "r") as f:
+    with open_verified(path, "hysteresis file") as f:
         if "h1" not in f or "a_in_v" not in f.attrs or "a_out_v" not in f.attrs:
             raise DataError(f"{path}: not a piezoctl hysteresis file (needs /h1, a_in_v, a_out_v)")
-        stored = f.attrs.get(DIGEST_ATTR)
-        if stored is not None and (not isinstance(stored, str) or stored != content_digest(f)):
-            raise DataError(f"{path}: damaged hysteresis file (content checksum mismatch); "
-                            "calibrate again or use another file")
         h1 = np.asarray(f["h1"][()])
         u = np.asarray(f["u_loop"][()]) if "u_loop" in f else None
         y = np.asarray(f["y_loop"][()]) if "y_loop" in f else None
