@@ -58,9 +58,11 @@ def identify(
     from piezoctl.experiment.identify import identify_device, write_identify_folder
     from piezoctl.identify.datafile import load_recording
     from piezoctl.identify.pipeline import identify_recording
-    from piezoctl.io.rundir import default_run_dir
+    from piezoctl.io.rundir import check_new_dir, default_run_dir
 
     try:
+        if out is not None:
+            check_new_dir(out)  # before the sweep: a bad --out costs nothing
         cfg, _ = load(config)
         s = cfg.identification
         changes = {}
