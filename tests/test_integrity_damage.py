@@ -179,6 +179,7 @@ def test_written_files_carry_checksums(tmp_path):
         assert path.read_bytes().startswith(MAGIC)
         verified_bytes(path)
         with h5py.File(path, "r") as f:
-            datasets = []
-            f.visititems(lambda n, o: datasets.append(o) if isinstance(o, h5py.Dataset) else None)
+            names: list[str] = []
+            f.visit(names.append)
+            datasets = [f[n] for n in names if isinstance(f[n], h5py.Dataset)]
             assert datasets and all(d.fletcher32 for d in datasets), name

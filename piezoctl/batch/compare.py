@@ -159,14 +159,14 @@ def _chunks(specs: list, workers: int) -> list[list]:
 
 
 def _execute(todo: list, store: PartStore, hysteresis_file: Path | None, plan: Plan, executor_name: str,
-             workers: int, progress: Callable[[int, int], None] | None) -> str:
+             workers: int, progress: Callable[[int, int], None] | None, remote_ok: bool = False) -> str:
     """Compute ``todo`` on the executor, writing each finished run's part file; returns its name."""
     from piezoctl.batch.executors import DaskExecutor, ProcessExecutor, make_executor, run_chunk, warm_up
 
     if executor_name == "processes":  # forked workers inherit the kernels the parent loaded
         for c in dict.fromkeys(s.controller for s in todo):
             warm_up(next(s for s in todo if s.controller == c), None)
-    ex = make_executor(executor_name, workers)
+    ex = make_executor(executor_name, workers, remote_ok=remote_ok)
     try:
         tables = _tables(plan, {s.table_key for s in todo}, hysteresis_file, ex)
         chunks = _chunks(todo, ex.workers)
@@ -192,7 +192,7 @@ def _execute(todo: list, store: PartStore, hysteresis_file: Path | None, plan: P
 
 
 def run_compare(cfg: Config, out: Path, *, plan: Plan | None = None, hysteresis_file: Path | None = None,
-                progress: Callable[[int, int], None] | None = None) -> CompareResult:
+                progress: Callable[[int, int], None] | None = None, remote_ok: bool = False) -> CompareResult:
     """Run (or resume) a compare into the folder ``out``.
 
     Parameters
@@ -209,15 +209,23 @@ def run_compare(cfg: Config, out: Path, *, plan: Plan | None = None, hysteresis_
         A hysteresis.h5 for every run, instead of calibrating.
     progress : callable, optional
         ``progress(done, total)`` over the runs computed now.
+    remote_ok : bool
+        True only when ``cfg.compare.executor`` came from the command line
+        (``--scheduler``): a remote Dask scheduler named by a config alone is
+        refused before anything runs.
 
     Raises
     ------
     ConfigError
-        A bad sweep, or ``out`` holds something else.
+        A bad sweep, ``out`` holds something else, or a config names a remote scheduler.
     ExecutorError
         The executor cannot start.
     """
+    from piezoctl.batch.executors import check_executor
+
     t0 = time.perf_counter()
+    check_executor(cfg.compare.executor, remote_ok,
+                   f"{cfg.source}: compare.executor" if cfg.source else "compare.executor")
     plan = plan or prepare(cfg, hysteresis_file=hysteresis_file)
     out = Path(out)
     resolved = replace(cfg, compare=replace(cfg.compare, sweep={a.name: a.values for a in plan.axes}))
@@ -231,7 +239,7 @@ def run_compare(cfg: Config, out: Path, *, plan: Plan | None = None, hysteresis_
         if todo:
             try:
                 name = _execute(todo, store, hysteresis_file, plan, cfg.compare.executor, cfg.compare.workers,
-                                progress)
+                                progress, remote_ok)
             finally:
                 store.flush()
             done = store.done(s.key for s in plan.specs)

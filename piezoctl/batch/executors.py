@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from piezoctl.errors import PiezoctlError, SimulationError
+from piezoctl.errors import ConfigError, PiezoctlError, SimulationError
 
 #: How long to try to reach a Dask scheduler, s.
 CONNECT_TIMEOUT_S = 10.0
@@ -285,7 +285,31 @@ class DaskExecutor:
                     pass
 
 
-def make_executor(name: str, workers: int = 0):
+#: The executors a config may name: they run on this machine only.
+LOCAL_EXECUTORS = ("processes", "serial", "local")
+
+
+def check_executor(name: str, remote_ok: bool, origin: str = "compare.executor") -> None:
+    """Refuse a remote Dask scheduler unless it came from the command line.
+
+    A Dask scheduler exchanges pickles: a config from someone else naming
+    ``tcp://their-host`` would make piezoctl unpickle what that host sends.
+    So a config may name only the local executors; a remote scheduler is
+    taken from ``--scheduler`` alone (``remote_ok``).
+
+    Raises
+    ------
+    ConfigError
+        ``name`` is remote and ``remote_ok`` is false (one line naming ``origin``).
+    """
+    if name not in LOCAL_EXECUTORS and not remote_ok:
+        raise ConfigError(f"{origin} = {name!r}: a remote Dask scheduler is never taken from a config "
+                          f"(it would send pickles to unpickle); allowed in a config: "
+                          f"{', '.join(LOCAL_EXECUTORS)}; a remote one only on the command line: "
+                          f"--scheduler {name}")
+
+
+def make_executor(name: str, workers: int = 0, *, remote_ok: bool = False):
     """The executor for a ``compare.executor`` / ``--scheduler`` value.
 
     Parameters
@@ -294,7 +318,11 @@ def make_executor(name: str, workers: int = 0):
         ``processes``, ``serial``, ``local`` or ``tcp://HOST:PORT``.
     workers : int
         Worker processes (``processes``, ``local``); 0: one per core.
+    remote_ok : bool
+        True only when ``name`` came from the command line (``--scheduler``):
+        a remote scheduler is refused otherwise (:func:`check_executor`).
     """
+    check_executor(name, remote_ok)
     if name == "serial":
         return SerialExecutor()
     if name == "processes":

@@ -143,7 +143,8 @@ def compare(
             for name in plan.controllers:  # the config's own gain sets; sweep points are not checked
                 warn_if_unstable(cfg, name)
         folder = out or default_run_dir(cfg.source, "compare")
-        result = run_compare(cfg, folder, plan=plan, hysteresis_file=hysteresis, progress=progress)
+        result = run_compare(cfg, folder, plan=plan, hysteresis_file=hysteresis, progress=progress,
+                             remote_ok=scheduler is not None)  # a remote scheduler: command line only
     except PiezoctlError as exc:
         if progress is not None:
             progress.stop()

@@ -43,7 +43,7 @@ def tune(
         cfg, text = load(config)
         omegas = parse_omegas(omega) if omega else None
         table, _ = load_or_calibrate(cfg)
-        executor = make_executor(scheduler, workers)
+        executor = make_executor(scheduler, workers, remote_ok=True)  # --scheduler: the command line
         try:
             result = run_tune(cfg, controller.value, table, budget=budget, omegas=omegas, duration_s=duration,
                               seed=seed, workers=ordered_map(executor))
