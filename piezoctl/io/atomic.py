@@ -158,14 +158,19 @@ def check_new_dir(final: Path, what: str = "--out") -> None:
         raise ConfigError(f"{what} = {final} already exists and is not empty; allowed: a new or empty folder")
 
 
-class _DeferredSigint:
-    """While active (main thread only), Ctrl-C is recorded instead of raised mid-write."""
+class DeferredSigint:
+    """While active (main thread only), Ctrl-C is recorded instead of raised mid-write.
+
+    :meth:`check` raises it (``KeyboardInterrupt``) where stopping is safe.  A
+    Python exception raised inside h5py's file-object driver can crash the
+    interpreter, so an HDF5 file is never built with Ctrl-C armed.
+    """
 
     def __init__(self) -> None:
         self.hit = False
         self._old: object = None
 
-    def __enter__(self) -> _DeferredSigint:
+    def __enter__(self) -> DeferredSigint:
         if threading.current_thread() is threading.main_thread():
             self._old = signal.signal(signal.SIGINT, self._note)
         return self
@@ -205,7 +210,7 @@ def staged_dir(final: Path, what: str = "--out") -> Iterator[Path]:
     make_dirs(final.parent, what)
     sweep_stale(final.parent)
     stage = final.parent / f".{final.name}{STAGE_TAG}{os.getpid()}"
-    with _DeferredSigint() as sigint:
+    with DeferredSigint() as sigint:
         try:
             if stage.exists():
                 shutil.rmtree(stage)

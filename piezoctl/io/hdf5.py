@@ -29,7 +29,7 @@ from pathlib import Path
 import h5py
 
 from piezoctl.errors import DataError
-from piezoctl.io.atomic import atomic_write
+from piezoctl.io.atomic import DeferredSigint, atomic_write
 
 #: Options of every dataset piezoctl writes.
 DATASET_OPTIONS: dict = {"compression": "gzip", "compression_opts": 4, "shuffle": True, "fletcher32": True}
@@ -52,14 +52,20 @@ def h5_writer(path: Path, *, shown: Path | None = None) -> Iterator[h5py.File]:
     shown : Path, optional
         The path named in an error message.
 
+    Ctrl-C while the file is built is held back until the build is done, then
+    raised before anything is written.
+
     Raises
     ------
     StorageError
         The bytes could not be written (``path`` is unchanged).
+    KeyboardInterrupt
+        Ctrl-C arrived while the file was built (``path`` is unchanged).
     """
     buf = io.BytesIO()
-    with h5py.File(buf, "w", libver=LIBVER, userblock_size=USERBLOCK) as f:
+    with DeferredSigint() as sigint, h5py.File(buf, "w", libver=LIBVER, userblock_size=USERBLOCK) as f:
         yield f
+    sigint.check()  # Ctrl-C while building: stop before anything reaches the disk
     view = buf.getbuffer()
     header = MAGIC + hashlib.sha256(view[USERBLOCK:]).hexdigest().encode() + b"\n"
     view[:len(header)] = header
