@@ -283,3 +283,29 @@ def test_atomic_write_leaves_old_or_new(tmp_path, monkeypatch):
         write_tables(tmp_path, "mae", ["a"], [[2.0]], [t], {"rows": 2})
     assert info.value.errno == errno.ENOSPC and "mae.csv" in str(info.value)
     assert tree(tmp_path) == before
+
+
+def test_large_files_are_built_on_disk_after_a_free_space_check(tmp_path, monkeypatch):
+    """Above the in-memory limit traces.h5 is built under its temporary name, checksummed, renamed;
+    with too little free space it is refused in one line before HDF5 writes anything."""
+    import shutil as sh
+    from collections import namedtuple
+
+    import h5py
+
+    import piezoctl.io.hdf5 as hdf5
+
+    monkeypatch.setattr(hdf5, "IN_MEMORY_MAX_BYTES", 1000)
+    r = invoke("simulate", *SHORT, "--out", tmp_path / "big")
+    assert r.exit_code == 0, r.output
+    path = tmp_path / "big" / "traces.h5"
+    assert path.read_bytes().startswith(hdf5.MAGIC)
+    hdf5.verified_bytes(path)
+    with h5py.File(path, "r") as f:
+        assert f["runs"][next(iter(f["runs"]))]["x"].fletcher32
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(sh, "disk_usage", lambda p: usage(10**9, 10**9 - 1000, 1000))
+    r = invoke("simulate", *SHORT, "--out", tmp_path / "runs" / "full")
+    one_line_error(r, str(tmp_path / "runs" / "full" / "traces.h5"), "MB free")
+    assert list((tmp_path / "runs").iterdir()) == []

@@ -10,6 +10,8 @@
   :func:`~piezoctl.io.atomic.atomic_write`.  The HDF5 library never sees the
   disk, so a full or read-only disk is an ordinary ``OSError`` (one line), never
   a crash inside the library, and the destination is either old or complete.
+  Files expected above 1 GiB are built on disk under the temporary name after
+  a free-space check, so memory stays flat.
 * Every file starts with a 512-byte HDF5 user block (which HDF5 readers skip)
   holding ``piezoctl sha256 <hex>``: the SHA-256 of the rest of the file.
   :func:`open_verified` checks it *before* the HDF5 library parses a byte, so
@@ -22,14 +24,16 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
 
-from piezoctl.errors import DataError
-from piezoctl.io.atomic import DeferredSigint, atomic_write
+from piezoctl.errors import DataError, StorageError
+from piezoctl.io.atomic import DeferredSigint, atomic_write, fsync_dir, storage_error, tmp_name
 
 #: Options of every dataset piezoctl writes.
 DATASET_OPTIONS: dict = {"compression": "gzip", "compression_opts": 4, "shuffle": True, "fletcher32": True}
@@ -41,8 +45,14 @@ USERBLOCK = 512
 MAGIC = b"piezoctl sha256 "
 
 
+#: A file expected larger than this is built on disk, not in memory, bytes.
+IN_MEMORY_MAX_BYTES = 1 << 30
+#: Free space kept beyond a large file's expected size, bytes.
+_HEADROOM_BYTES = 64 << 20
+
+
 @contextmanager
-def h5_writer(path: Path, *, shown: Path | None = None) -> Iterator[h5py.File]:
+def h5_writer(path: Path, *, shown: Path | None = None, size_hint: int | None = None) -> Iterator[h5py.File]:
     """Yield a new in-memory HDF5 file; when the block succeeds, write it atomically to ``path``.
 
     Parameters
@@ -51,6 +61,11 @@ def h5_writer(path: Path, *, shown: Path | None = None) -> Iterator[h5py.File]:
         Destination (replaced atomically; its folder must exist).
     shown : Path, optional
         The path named in an error message.
+    size_hint : int, optional
+        An upper bound of the file's size, bytes.  Above
+        :data:`IN_MEMORY_MAX_BYTES` the file is built under its temporary name
+        on disk instead (memory stays flat), after checking that the disk has
+        room for it: a full disk is refused in one line before HDF5 writes.
 
     Ctrl-C while the file is built is held back until the build is done, then
     raised before anything is written.
@@ -62,6 +77,11 @@ def h5_writer(path: Path, *, shown: Path | None = None) -> Iterator[h5py.File]:
     KeyboardInterrupt
         Ctrl-C arrived while the file was built (``path`` is unchanged).
     """
+    path = Path(path)
+    if size_hint is not None and size_hint > IN_MEMORY_MAX_BYTES:
+        with _on_disk(path, shown or path, size_hint) as f:
+            yield f
+        return
     buf = io.BytesIO()
     with DeferredSigint() as sigint, h5py.File(buf, "w", libver=LIBVER, userblock_size=USERBLOCK) as f:
         yield f
@@ -69,8 +89,44 @@ def h5_writer(path: Path, *, shown: Path | None = None) -> Iterator[h5py.File]:
     view = buf.getbuffer()
     header = MAGIC + hashlib.sha256(view[USERBLOCK:]).hexdigest().encode() + b"\n"
     view[:len(header)] = header
-    atomic_write(Path(path), view, shown=shown)
+    atomic_write(path, view, shown=shown)
     del view
+
+
+@contextmanager
+def _on_disk(path: Path, shown: Path, size_hint: int) -> Iterator[h5py.File]:
+    """:func:`h5_writer` for a large file: built under its temporary name, checksummed, renamed."""
+    need = int(size_hint) + _HEADROOM_BYTES
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError as exc:
+        raise storage_error(exc, shown) from None
+    if free < need:
+        raise StorageError(f"cannot write {shown}: it needs up to {need / 1e6:.0f} MB and its disk has "
+                           f"{free / 1e6:.0f} MB free; earlier data is left as it was")
+    tmp = tmp_name(path)
+    try:
+        with DeferredSigint() as sigint:
+            with h5py.File(tmp, "w", libver=LIBVER, userblock_size=USERBLOCK) as f:
+                yield f
+            sigint.check()
+        with open(tmp, "r+b") as fh:
+            h = hashlib.sha256()
+            fh.seek(USERBLOCK)
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                h.update(block)
+            fh.seek(0)
+            fh.write(MAGIC + h.hexdigest().encode() + b"\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise storage_error(exc, shown) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
 
 
 def verified_bytes(path: Path, what: str = "file") -> bytes:

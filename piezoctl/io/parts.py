@@ -247,13 +247,13 @@ class PartStore:
         recompression); the root attributes are those of ``simulate``'s
         traces.h5 with ``kind='compare'``.
         """
+        summaries = [s for s in summaries if s.get("traces")]
+        size = sum((self.parts / f"{s['key']}.h5").stat().st_size + 65536 for s in summaries)
         n = 0
-        with h5_writer(Path(path)) as f:
+        with h5_writer(Path(path), size_hint=size) as f:
             stamp_provenance(f, config_yaml=config_yaml, kind="compare", **(attrs or {}))
             runs = f.create_group("runs")
             for s in summaries:
-                if not s.get("traces"):
-                    continue
                 with h5py.File(self.parts / f"{s['key']}.h5", "r") as src:
                     src.copy(src["runs"][s["group"]], runs, name=s["group"])
                 _reattach_scale(runs[s["group"]])

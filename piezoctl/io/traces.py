@@ -111,7 +111,9 @@ def write_traces(path: Path, runs: Iterable[tuple[str, Mapping, Mapping, Mapping
     kind : str
         What produced the file (``simulate``, ``compare``, ...).
     """
-    with h5_writer(Path(path)) as f:
+    runs = list(runs)
+    raw = sum(np.asarray(v).size * 8 for _, traces, _, _ in runs for v in traces.values())
+    with h5_writer(Path(path), size_hint=raw + 65536 * len(runs)) as f:
         stamp_provenance(f, config_yaml=config_yaml, kind=kind)
         grp = f.create_group("runs")
         for name, traces, units, attrs in runs:
