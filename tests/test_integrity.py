@@ -207,11 +207,17 @@ def test_stale_staging_folders_are_swept_and_only_ours(tmp_path):
                                                              f".photos.partial-{pid}", "new"])
 
 
-def test_ctrl_c_during_the_write_exits_130_with_nothing_written(tmp_path, monkeypatch):
-    """SIGINT while traces.h5 is being written: exit 130, no folder, no staging folder."""
-    import piezoctl.io.traces as traces
+@pytest.mark.parametrize(("command", "hook"), [
+    (("simulate", *SHORT), "piezoctl.io.traces.write_run_group"),
+    (("calibrate",), "piezoctl.io.hysteresis_file.stamp_provenance"),
+])
+def test_ctrl_c_during_the_write_exits_130_with_nothing_written(tmp_path, monkeypatch, command, hook):
+    """SIGINT while an HDF5 file is being written: exit 130, no folder, no staging folder."""
+    import importlib
 
-    real = traces.write_run_group
+    module_name, name = hook.rsplit(".", 1)
+    module = importlib.import_module(module_name)
+    real = getattr(module, name)
     sent = []
 
     def interrupted(*a, **k):
@@ -219,9 +225,9 @@ def test_ctrl_c_during_the_write_exits_130_with_nothing_written(tmp_path, monkey
         os.kill(os.getpid(), signal.SIGINT)  # the user's Ctrl-C lands mid-write
         return real(*a, **k)
 
-    monkeypatch.setattr(traces, "write_run_group", interrupted)
+    monkeypatch.setattr(module, name, interrupted)
     runs = tmp_path / "runs"
-    r = invoke("simulate", *SHORT, "--out", runs / "run")
+    r = invoke(*command, "--out", runs / "run")
     assert sent
     assert r.exit_code == 130, (r.exit_code, r.output)
     assert "interrupted: nothing was written" in r.output and "Traceback" not in r.output

@@ -40,6 +40,9 @@ def calibrate(
             save_hysteresis(tmp / "hysteresis.h5", result.hysteresis, result.u_loop_v, result.y_loop_v)
     except PiezoctlError as exc:
         fail(exc)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: nothing was written", err=True)
+        raise typer.Exit(code=130) from None
     h = result.hysteresis
     typer.echo(f"A_in = {h.a_in_v:.4f} V, A_out = {h.a_out_v * 10:.4f} µm ({h.a_out_v:.4f} V), "
                f"|A_out/A_in| = {h.a_out_v / h.a_in_v:.4f} (b/a2 = {cfg.model.static_gain:.4f})")
