@@ -148,6 +148,7 @@ def test_really_full_disk_simulate_no_segfault(tiny_disk):
     ("simulate", *SHORT),
     ("calibrate",),
     ("compare", PAPER, "-c", "emk", "-w", "10", "-d", "0.05", "--scheduler", "serial", "--no-report"),
+    ("track", "-d", "0.05"),
 ])
 def test_read_only_disk_is_one_line(read_only_disk, command):
     r = invoke(*command, "--out", read_only_disk / "x")
@@ -159,6 +160,7 @@ def test_read_only_disk_is_one_line(read_only_disk, command):
     ("calibrate",),
     ("identify", "-d", "1", "--band", "20", "2000"),
     ("compare", PAPER, "-c", "emk", "-w", "10", "-d", "0.05", "--scheduler", "serial", "--no-report"),
+    ("track", "-d", "0.05"),
 ])
 def test_out_under_a_file_is_one_line(tmp_path, command):
     (tmp_path / "notes.txt").write_text("keep me")

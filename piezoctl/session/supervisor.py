@@ -39,6 +39,7 @@ from piezoctl.devices.base import DeviceError, open_device
 from piezoctl.devices.guard import GuardLimits, OutputGuard, check_limits
 from piezoctl.errors import ConfigError, LimitError
 from piezoctl.experiment.check import check_gain_set
+from piezoctl.io.atomic import atomic_write, check_new_dir, make_dirs
 from piezoctl.io.stream import H_BEAT, H_LAST_U, H_RAMP_N, SharedRing, StreamWriter, TraceStream, mark_status
 from piezoctl.reference import PeriodicReference
 from piezoctl.session.loop import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, Stop, ramp_out, run_loop
@@ -156,10 +157,10 @@ def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: floa
 
 
 def _new_folder(out_dir: Path) -> Path:
+    """Create ``--out`` (new or empty); a file in the way or a read-only disk is one line."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise ConfigError(f"--out = {out_dir} already exists and is not empty; allowed: a new or empty folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_new_dir(out_dir)
+    make_dirs(out_dir)
     return out_dir
 
 
@@ -271,7 +272,7 @@ def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float
     guard = OutputGuard(limits)
     dev.open()  # DeviceError: one line, nothing written yet
     out_dir = _new_folder(out_dir)
-    (out_dir / "config.yaml").write_text(config_yaml)
+    atomic_write(out_dir / "config.yaml", config_yaml)
     names = ["t", "x_d", "x", "e", "u", "u_out", "u_applied", *ctrl.part_names, "t_wall", "lateness", "compute"]
     attrs = {"controller": controller, "omega_rad_s": float(omega_rad_s), "duration_s": n * dt, "dt_s": dt,
              "period_s": ref.period_s, "device": dev.identity, "feedforward": feedforward_origin,
