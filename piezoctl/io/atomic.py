@@ -168,11 +168,13 @@ class DeferredSigint:
 
     def __init__(self) -> None:
         self.hit = False
+        self._installed = False
         self._old: object = None
 
     def __enter__(self) -> DeferredSigint:
         if threading.current_thread() is threading.main_thread():
             self._old = signal.signal(signal.SIGINT, self._note)
+            self._installed = True
         return self
 
     def _note(self, signum, frame) -> None:
@@ -184,8 +186,10 @@ class DeferredSigint:
             raise KeyboardInterrupt
 
     def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)  # type: ignore[arg-type]
+        if self._installed:  # None: a handler set outside Python; SIG_DFL is the closest
+            old = signal.SIG_DFL if self._old is None else self._old
+            signal.signal(signal.SIGINT, old)  # type: ignore[arg-type]
+            self._installed = False
 
 
 @contextmanager
