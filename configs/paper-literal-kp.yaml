@@ -4,7 +4,8 @@
 # learning_law: literal, i.e. the learning update as printed in eq 34,
 # f̂_k = Sat_ρ(f̂_{k-N}) - kp·r_k, which puts kp·kq = 114 000 on r within one
 # sample.  At ΔT = 1e-4 s this is UNSTABLE: the per-sample closed loop has
-# spectral radius ≈ 5.16 (the literal form is stable only up to kp·kq ≈ 13 000).
+# spectral radius ≈ 5.32 on the nominal model and 5.22 on the stage's plant (the
+# literal form is stable only up to kp·kq of about 12 000, see `piezoctl check`).
 # It is kept to show that: `piezoctl check configs/paper-literal-kp.yaml`
 # reports proposed UNSTABLE and exits 1, and `simulate` warns and runs away.
 # Use configs/paper.yaml (learning_law: continuous) for real runs.
@@ -18,11 +19,12 @@
 
 dt_s: 1.0e-4                # sampling period ΔT, s (10 kHz)
 
-model:                      # nominal model of eq 4: x'' + a1 x' + a2 x = b u (x in sensor V)
-  a1: 1.65e3                # damping, 1/s
-  a2: 5.19e5                # stiffness, 1/s^2
-  b: 5.53e5                 # input gain, sensor V/s^2 per amplifier-input V
-  # or a file: model: models/paper-eq4.yaml
+model:                      # the controllers' nominal model: x'' + a1 x' + a2 x = b u (x in sensor V)
+  a1: 6.50e2                # damping, 1/s: Section 5's "error parameter a1 = 6.50e2" (eq 60)
+  a2: 5.19e5                # stiffness, 1/s^2 (eq 4)
+  b: 5.53e5                 # input gain, sensor V/s^2 per amplifier-input V (eq 4)
+  # on hardware use the identified model instead: model: models/paper-eq4.yaml
+  # (configs/hardware.yaml), or identify's own: model: runs/id/model.yaml
 
 gains:                      # Table 1; an entry may instead be a file, e.g. proposed: gains/table1-proposed.yaml
   emk:      {lambda: 90, alpha: 4130}                     # eq 61; λ 1/s, α 1/s
@@ -39,7 +41,7 @@ reference:                  # x_d(t) = offset + trip/2 (1 - cos ωt)
   duration_s: 5             # length of each run, s
 
 stage:                      # the embedded virtual P-517.3CD stage with E-505 amplifier
-  model: {a1: 650, a2: 5.19e5, b: 5.53e5}       # true plant: a1 differs from the nominal (Section 5)
+  model: {a1: 1.65e3, a2: 5.19e5, b: 5.53e5}    # true plant: eq 60 (the identified eq 4)
   drift:                    # thermal drift d(t) = offset + amplitude sin(omega t) on x'', sensor V/s^2
     offset: 1.0e5           # V/s^2
     amplitude: 3.0e3        # V/s^2

@@ -4,14 +4,20 @@
 # rad/s.  Model coefficients are in sensor volts (1 V = 10 µm), as identified
 # in eq 4.  Every section and key is optional; an omitted one takes the same
 # value as written here.
+#
+# Section 5's mismatch as eq 60 states it: the virtual stage (the plant) has the
+# identified a1 = 1.65e3 of eq 4, and the controllers' nominal model uses the
+# "error parameter a1 = 6.50e2" to simulate the unmodeled uncertainty.  The
+# other reading (nominal 1650, plant 650) is configs/paper-reversed-mismatch.yaml.
 
 dt_s: 1.0e-4                # sampling period ΔT, s (10 kHz)
 
-model:                      # nominal model of eq 4: x'' + a1 x' + a2 x = b u (x in sensor V)
-  a1: 1.65e3                # damping, 1/s
-  a2: 5.19e5                # stiffness, 1/s^2
-  b: 5.53e5                 # input gain, sensor V/s^2 per amplifier-input V
-  # or a file: model: models/paper-eq4.yaml
+model:                      # the controllers' nominal model: x'' + a1 x' + a2 x = b u (x in sensor V)
+  a1: 6.50e2                # damping, 1/s: Section 5's "error parameter a1 = 6.50e2" (eq 60)
+  a2: 5.19e5                # stiffness, 1/s^2 (eq 4)
+  b: 5.53e5                 # input gain, sensor V/s^2 per amplifier-input V (eq 4)
+  # on hardware use the identified model instead: model: models/paper-eq4.yaml
+  # (configs/hardware.yaml), or identify's own: model: runs/id/model.yaml
 
 gains:                      # Table 1; an entry may instead be a file, e.g. proposed: gains/table1-proposed.yaml
   emk:      {lambda: 90, alpha: 4130}                     # eq 61; λ 1/s, α 1/s
@@ -27,7 +33,7 @@ reference:                  # x_d(t) = offset + trip/2 (1 - cos ωt)
   duration_s: 5             # length of each run, s
 
 stage:                      # the embedded virtual P-517.3CD stage with E-505 amplifier
-  model: {a1: 650, a2: 5.19e5, b: 5.53e5}       # true plant: a1 differs from the nominal (Section 5)
+  model: {a1: 1.65e3, a2: 5.19e5, b: 5.53e5}    # true plant: eq 60 (the identified eq 4)
   drift:                    # thermal drift d(t) = offset + amplitude sin(omega t) on x'', sensor V/s^2
     offset: 1.0e5           # V/s^2
     amplitude: 3.0e3        # V/s^2

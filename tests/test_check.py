@@ -45,7 +45,9 @@ def test_literal_kp_is_unstable():
     cfg = load_config(LITERAL)
     rep = check_config(cfg)
     g = {c.controller: c for c in rep.gains}
-    assert g["proposed"].spectral_radius == pytest.approx(5.16, abs=0.01)
+    # Measured on eq 60's set-up: 5.318 on the nominal model (a1 = 650), 5.221 on the stage (a1 = 1650).
+    assert g["proposed"].spectral_radius == pytest.approx(5.318, abs=0.001)
+    assert g["proposed"].spectral_radius_true_plant == pytest.approx(5.221, abs=0.001)
     assert not g["proposed"].stable and g["proposed"].margin < -4
     assert math.isnan(g["proposed"].steady_drift_error_um)  # no steady state
     assert g["emk"].stable and g["observer"].stable
@@ -134,10 +136,10 @@ def test_check_literal_config_fails():
     r = invoke("check", LITERAL)
     assert r.exit_code == 1
     lines = gain_lines(r.output)
-    assert lines["proposed"].startswith("proposed: UNSTABLE, spectral radius 5.16")
+    assert lines["proposed"].startswith("proposed: UNSTABLE, spectral radius 5.318")
     assert lines["emk"].startswith("emk: STABLE") and lines["observer"].startswith("observer: STABLE")
     last = r.output.strip().splitlines()[-1]
-    assert "proposed" in last and "unstable" in last and "5.16" in last
+    assert "proposed" in last and "unstable" in last and "5.318" in last
     assert "Traceback" not in r.output
 
 
@@ -156,18 +158,25 @@ def test_check_without_config_is_the_paper():
 
 
 def test_check_unreachable_reference(tmp_path):
-    # Needs ≈ -3.0..11.1 V at 500 rad/s (the amplifier takes -2..12 V); 10 rad/s still fits.
+    # At 1100 rad/s the nominal inverse needs mid ± amp with (closed form, as above)
+    # amp = (A/b)·hypot(ω² − a2, a1 ω) ≈ 8.1 V around ≈ 4.0 V: beyond -2..12 V; 10 rad/s still fits.
     cfg = tmp_path / "fast.yaml"
-    cfg.write_text("reference: {omega_rad_s: [10, 500]}\n")
+    cfg.write_text("reference: {omega_rad_s: [10, 1100]}\n")
+    m = load_config(cfg).model
+    w, half = 1100.0, 4.5
+    mid = (m.a2 * half - 1e5) / m.b
+    amp = half / m.b * math.hypot(w**2 - m.a2, m.a1 * w)
+    headroom = min(mid - amp + 2.0, 12.0 - mid - amp)
+    assert headroom < -1.0
     r = invoke("check", cfg)
     assert r.exit_code == 1
     assert re.search(r"^reference at 10 rad/s .*: fits", r.output, re.M)
-    line = re.search(r"^reference at 500 rad/s .*$", r.output, re.M).group(0)
-    assert "does NOT fit" in line and "headroom -1.0" in line
+    line = re.search(r"^reference at 1100 rad/s .*$", r.output, re.M).group(0)
+    assert "does NOT fit" in line and f"headroom {headroom:.2f} V" in line
     assert set(gain_lines(r.output)) == {"emk", "observer", "proposed"}
     assert all("STABLE," in v for v in gain_lines(r.output).values())
     last = r.output.strip().splitlines()[-1]
-    assert "500 rad/s" in last and "cannot be reached" in last
+    assert "1100 rad/s" in last and "cannot be reached" in last
 
 
 def test_check_missing_config_is_one_line(tmp_path):
@@ -190,7 +199,7 @@ def test_simulate_warns_on_unstable_gain_set(tmp_path):
     r = invoke("simulate", LITERAL, "-c", "proposed", "-w", 10, "-d", 0.2, "--out", tmp_path / "lit", "--no-report")
     warnings = [ln for ln in r.output.splitlines() if ln.startswith("warning:")]
     assert len(warnings) == 1
-    assert "proposed" in warnings[0] and "unstable" in warnings[0] and "5.164" in warnings[0]
+    assert "proposed" in warnings[0] and "unstable" in warnings[0] and "5.318" in warnings[0]
     assert r.exit_code == 0, r.output  # it still runs: only a later `track` refuses
     assert (tmp_path / "lit" / "traces.h5").exists()
 
@@ -217,7 +226,7 @@ def test_stable_on_nominal_but_not_on_the_stage_plant(tmp_path):
     rep = check_config(load_config(cfg), ["proposed"])
     g = rep.gains[0]
     assert g.stable and not g.stable_true_plant and not g.ok and not rep.ok
-    assert g.spectral_radius_true_plant == pytest.approx(1.20, abs=0.01)
+    assert g.spectral_radius_true_plant == pytest.approx(1.368, abs=0.001)  # measured (nominal a1 = 650)
     r = invoke("check", cfg, "-c", "proposed")
     assert r.exit_code == 1
     assert "proposed: STABLE on the nominal model but UNSTABLE on the stage's plant" in r.output

@@ -14,12 +14,15 @@ from piezoctl.reference import PeriodicReference
 from piezoctl.sim.tracking import run_closed_loop, run_tracking
 
 OMEGAS = (10.0, 30.0, 50.0)
-# MAE over the whole 5-s run with sensor noise, µm: what a prototype measured on this
-# virtual stage (EMK 2.9/3.7/4.7, observer 0.05/0.17/0.37, proposed 0.04/0.07/0.12).
+# MAE over the whole 5-s run with sensor noise, µm, on configs/paper.yaml (eq 60's mismatch:
+# stage a1 = 1650, nominal a1 = 650), as measured when the mismatch was put the paper's
+# way round: EMK 3.130/3.323/3.700, observer 0.0484/0.1751/0.3719, proposed
+# 0.0382/0.0732/0.1196.  The band leaves room for numerical noise across platforms,
+# not for a change of model: the reversed reading gives EMK 4.47 and proposed 0.104 at 50 rad/s.
 EXPECTED = {
-    "emk": (2.9, 3.7, 4.7),
-    "observer": (0.05, 0.17, 0.37),
-    "proposed": (0.04, 0.07, 0.12),
+    "emk": (3.130, 3.323, 3.700),
+    "observer": (0.0484, 0.1751, 0.3719),
+    "proposed": (0.0382, 0.0732, 0.1196),
 }
 
 
@@ -36,7 +39,7 @@ def table(paper_cfg, paper_cal):
 def test_mae_in_expected_range(table, controller):
     for w, expected in zip(OMEGAS, EXPECTED[controller]):
         mae = table[controller, w].metrics.mae_um
-        assert expected / 1.35 < mae < expected * 1.35, (controller, w, mae)
+        assert mae == pytest.approx(expected, rel=0.05), (controller, w, mae)
 
 
 def test_paper_ordering_at_every_omega(table):
@@ -92,6 +95,28 @@ def test_learning_reduces_error_period_by_period(table):
 def test_mae_is_mean_abs_error(table):
     r = table["observer", 30.0]
     assert r.metrics.mae_um == pytest.approx(np.mean(np.abs(r.traces["x"] - r.traces["x_d"])), rel=1e-12)
+
+
+def test_true_position_is_recorded_and_differs_from_the_reading_by_the_noise(table, paper_cfg):
+    r = table["proposed", 10.0]
+    x, xt, xd = r.traces["x"], r.traces["x_true"], r.traces["x_d"]
+    assert r.metrics.mae_true_um == pytest.approx(np.mean(np.abs(xt - xd)), rel=1e-12)
+    # The reading is the true position plus 1 mV (10 nm) rms noise, quantised to 16 bits
+    # over 20 V (0.305 mV, 3.05 nm, a code): the difference has the noise's rms.
+    lsb_um = 20.0 / (2**16 - 1) * 10.0
+    noise_um = paper_cfg.stage.noise_v * 10.0
+    assert np.std(x - xt) == pytest.approx(np.sqrt(noise_um**2 + lsb_um**2 / 12), rel=0.02)
+    assert abs(np.mean(x - xt)) < 1e-3
+    # Noise inflates the MAE of the reading: at 10 rad/s the error is of the noise's size.
+    assert r.metrics.mae_true_um < r.metrics.mae_um
+
+
+def test_true_position_equals_reading_without_noise_or_quantisation(paper_cfg, paper_cal):
+    stage = dataclasses.replace(paper_cfg.stage, noise_v=0.0, adc_bits=0)
+    r = run_tracking(dataclasses.replace(paper_cfg, stage=stage), "observer", 30.0, paper_cal.hysteresis,
+                     duration_s=0.5)
+    np.testing.assert_array_equal(r.traces["x"], r.traces["x_true"])
+    assert r.metrics.mae_true_um == r.metrics.mae_um
 
 
 def test_literal_kp_runs_away(paper_cfg, paper_cal):

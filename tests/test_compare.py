@@ -305,5 +305,5 @@ def test_compare_runs_the_check_first(tmp_path):
     literal = PAPER.parent / "paper-literal-kp.yaml"
     r = invoke("compare", literal, "-c", "proposed,observer", "-w", 30, "-d", 0.2, "--scheduler", "serial",
                "--out", tmp_path / "lit")
-    assert "warning: proposed is unstable" in r.output and "spectral radius 5.164" in r.output
+    assert "warning: proposed is unstable" in r.output and "spectral radius 5.318" in r.output
     assert "warning: observer" not in r.output

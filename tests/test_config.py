@@ -67,7 +67,7 @@ def test_paper_yaml_has_the_papers_numbers():
     assert cfg.source == str(PAPER)
     assert cfg.text == PAPER.read_text(encoding="utf-8")
     assert cfg.dt_s == 1.0e-4
-    assert (cfg.model.a1, cfg.model.a2, cfg.model.b) == (1.65e3, 5.19e5, 5.53e5)
+    assert (cfg.model.a1, cfg.model.a2, cfg.model.b) == (6.50e2, 5.19e5, 5.53e5)  # eq 60's nominal a1
     assert cfg.model.source is None
     assert list(cfg.gains) == ["emk", "observer", "proposed"]
     assert cfg.gains["emk"] == GainSet("emk", lam=90.0, alpha=4130.0)
@@ -77,7 +77,7 @@ def test_paper_yaml_has_the_papers_numbers():
                                             learning_law="continuous")
     assert cfg.reference == ReferenceConfig("sine", 90.0, 0.0, (10.0, 30.0, 50.0), 5.0)
     stage = cfg.stage
-    assert stage.model == ModelParams(a1=650.0, a2=5.19e5, b=5.53e5)
+    assert stage.model == ModelParams(a1=1650.0, a2=5.19e5, b=5.53e5)  # eq 60's plant
     assert stage.drift == DriftConfig(offset=1.0e5, amplitude=3.0e3, omega_rad_s=1.0e-3)
     assert (stage.hysteresis.operators, stage.hysteresis.loop_width_frac,
             stage.hysteresis.max_threshold_frac) == (12, 0.13, 0.9)

@@ -26,7 +26,7 @@ from piezoctl.io.parts import PartStore, atomic_write
 from piezoctl.io.tables import Table, write_tables
 from piezoctl.paper import PAPER_NAMES, SOURCES, paper_mae_um, paper_ratio
 
-METRICS = ("mae_um", "rmse_um", "max_abs_e_um", "mae_last_period_um", "u_min_v", "u_max_v")
+METRICS = ("mae_um", "rmse_um", "max_abs_e_um", "mae_last_period_um", "u_min_v", "u_max_v", "mae_true_um")
 #: Largest chunk of runs one task carries.
 MAX_CHUNK = 16
 
@@ -312,7 +312,8 @@ def layout_table(plan: Plan, rows: list[dict]) -> Table:
     duration = rows[0]["duration_s"] if rows else 0.0
     fmt = {i: ".6g" for i in range(1, 1 + len(names))}
     fmt.update({i: ".4f" for i in range(1 + len(names), len(header))})
-    return Table(header, body, title=f"MAE over {duration:g} s, µm, on the virtual stage", formats=fmt)
+    return Table(header, body, title=f"MAE over {duration:g} s, µm, on the virtual stage (ADC reading x; "
+                                     "on the true position: mae_true_um in mae.csv)", formats=fmt)
 
 
 def paper_table(plan: Plan, rows: list[dict]) -> Table | None:
@@ -328,9 +329,9 @@ def paper_table(plan: Plan, rows: list[dict]) -> Table | None:
         return None
     omegas = plan.omegas_rad_s
 
-    def our(c, w):
+    def our(c, w, metric="mae_um"):
         r = ours.get((c, w))
-        return r["mae_um"] if r is not None and r["status"] == "ok" else None
+        return r.get(metric) if r is not None and r["status"] == "ok" else None
 
     def mae(values):
         return [None if v is None else f"{v:.4f}" for v in values]
@@ -341,6 +342,7 @@ def paper_table(plan: Plan, rows: list[dict]) -> Table | None:
     body = []
     for c in present:
         body.append([label(c), "ours", *mae(our(c, w) for w in omegas)])
+        body.append(["", "ours, true x", *mae(our(c, w, "mae_true_um") for w in omegas)])
         body.append(["", "paper sim", *mae(paper_mae_um("simulated", c, w) for w in omegas)])
         body.append(["", "paper exp", *mae(paper_mae_um("experimental", c, w) for w in omegas)])
     for num in ("observer", "emk"):
@@ -351,7 +353,8 @@ def paper_table(plan: Plan, rows: list[dict]) -> Table | None:
             body.append(["", "paper exp", *ratio(paper_ratio("experimental", num, "proposed", w)
                                                  for w in omegas)])
     header = ["controller", "source", *(f"{w:g} rad/s" for w in omegas)]
-    notes = [f"MAE in µm, ratios dimensionless; paper sim: {SOURCES['simulated']}, paper exp: "
+    notes = [f"MAE in µm (ours: of the ADC reading; ours, true x: of the noise-free position), "
+             f"ratios dimensionless (of the readings); paper sim: {SOURCES['simulated']}, paper exp: "
              f"{SOURCES['experimental']}; – where the paper gives no value"]
     return Table(header, body, title="Ours (virtual stage) beside the paper", notes=notes)
 

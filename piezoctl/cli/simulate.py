@@ -83,6 +83,9 @@ def simulate(
     typer.echo(f"{controller.value} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
                f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "
                f"max |e| {m.max_abs_e_um:.3f} µm), u in {m.u_min_v:.2f}..{m.u_max_v:.2f} V")
+    if m.mae_true_um is not None:
+        typer.echo(f"  (MAE of the ADC reading; of the true, noise-free position: {m.mae_true_um:.4f} µm, "
+                   f"last period {m.mae_true_last_period_um:.4f} µm)")
     typer.echo(f"wrote {folder}")
     if report:
         write_report_or_warn(folder)

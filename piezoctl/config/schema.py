@@ -191,7 +191,8 @@ class StageConfig:
     Attributes
     ----------
     model : ModelParams
-        True plant; differs from the nominal model in a1 (Section 5).
+        True plant: eq 60's a1 = 1650 (eq 4's identified model); the
+        controllers' nominal model has the "error parameter" a1 = 650.
     drift : DriftConfig
         Thermal drift acting on x'' (sensor V/s^2).
     hysteresis : HysteresisConfig
@@ -210,7 +211,7 @@ class StageConfig:
         Stage travel, µm; references outside it are refused.
     """
 
-    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
+    model: ModelParams = field(default_factory=ModelParams)
     drift: DriftConfig = field(default_factory=DriftConfig)
     hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
     noise_v: float = 1.0e-3
@@ -257,7 +258,8 @@ class Config:
     dt_s : float
         Sampling period ΔT, s.
     model : ModelParams
-        Nominal model the controllers use (eq 4).
+        Nominal model the controllers use: eq 4 with Section 5's error
+        parameter a1 = 650 (eq 60) by default.
     gains : dict of str to GainSet
         Gain sets keyed by controller name.
     reference, stage, calibration, device, identification, compare
@@ -269,7 +271,7 @@ class Config:
     """
 
     dt_s: float = 1.0e-4
-    model: ModelParams = field(default_factory=ModelParams)
+    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
     gains: dict[str, GainSet] = field(default_factory=dict)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     stage: StageConfig = field(default_factory=StageConfig)

@@ -26,6 +26,7 @@ from piezoctl.errors import DataError
 
 LONG_NAMES = {
     "t": "time", "x_d": "reference position", "x": "measured position", "e": "tracking error x - x_d",
+    "x_true": "true position, noise-free (virtual stage only)",
     "u": "controller output (amplifier input)", "u_applied": "amplifier input after DAC and clamp",
     "u1": "observer-based state feedback (eq 19)", "u2": "static-hysteresis feedforward (eq 20)",
     "u3": "repetitive learning (eq 21)", "d_hat": "drift estimate (eq 22)",

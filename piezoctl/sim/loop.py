@@ -28,7 +28,7 @@ DIVERGED_V = 1.0e3
 @njit(cache=True)
 def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
                 cp, cs, mem, table, xd, dxd, ddxd, phase,
-                x_out, u_out, ua_out, parts_out):
+                x_out, u_out, ua_out, parts_out, xt_out):
     """Run the closed loop over ``xd.size`` samples with the controller ``kernel_id``.
 
     ``kernel_id`` selects :func:`~piezoctl.controllers.law.composite_step`
@@ -37,7 +37,8 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
 
     Writes the ADC reading ``x_out[k]`` (V), the controller output
     ``u_out[k]`` (V), the voltage that reached the amplifier ``ua_out[k]`` (V)
-    and the controller parts ``parts_out[:, k]``.  Returns the number of
+    and the controller parts ``parts_out[:, k]``, and the true (noise-free,
+    unquantised) position ``xt_out[k]`` (sensor V) that reading was taken of.  Returns the number of
     samples completed; fewer than ``xd.size`` means the run diverged (a
     non-finite u or a position beyond :data:`DIVERGED_V`).
     """
@@ -45,6 +46,7 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
     parts = np.zeros(parts_out.shape[0])
     for k in range(xd.size):
         y = stage_measure(sp, xv, noise[k])
+        xt = xv[0]
         if kernel_id == KERNEL_PID:
             u = pid_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
         else:
@@ -53,6 +55,7 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
             return k
         ua = stage_apply(sp, xv, play, weights, thresholds, u, k * dt)
         x_out[k] = y
+        xt_out[k] = xt
         u_out[k] = u
         ua_out[k] = ua
         for j in range(parts.size):

@@ -24,14 +24,20 @@ from piezoctl.units import UM_PER_V
 
 #: Units of each trace, as written to HDF5.
 TRACE_UNITS = {
-    "t": "s", "x_d": "um", "x": "um", "e": "um", "u": "V", "u_applied": "V",
+    "t": "s", "x_d": "um", "x": "um", "e": "um", "x_true": "um", "u": "V", "u_applied": "V",
     "u1": "V", "u2": "V", "u3": "V", "d_hat": "V/s^2", "f_hat": "V/s",
 }
 
 
 @dataclass(frozen=True)
 class TrackingMetrics:
-    """Error statistics of one run (µm, V)."""
+    """Error statistics of one run (µm, V).
+
+    ``mae_um`` and the other error statistics are taken on the ADC reading
+    ``x`` (what a hardware session sees: sensor noise and quantisation
+    included); ``mae_true_um`` and ``mae_true_last_period_um`` on the true,
+    noise-free position, which only the virtual stage knows (None elsewhere).
+    """
 
     mae_um: float
     rmse_um: float
@@ -39,12 +45,17 @@ class TrackingMetrics:
     mae_last_period_um: float
     u_min_v: float
     u_max_v: float
+    mae_true_um: float | None = None
+    mae_true_last_period_um: float | None = None
 
     @classmethod
-    def compute(cls, e_um: np.ndarray, u_v: np.ndarray, period_samples: float) -> TrackingMetrics:
-        """Statistics of the error ``e_um`` (µm) and the input ``u_v`` (V)."""
+    def compute(cls, e_um: np.ndarray, u_v: np.ndarray, period_samples: float,
+                e_true_um: np.ndarray | None = None) -> TrackingMetrics:
+        """Statistics of the error ``e_um`` (µm, on the reading), the input ``u_v`` (V) and,
+        where known, the true error ``e_true_um`` (µm, true position − x_d), all shape (K,)."""
         n_last = max(1, min(e_um.size, int(round(period_samples))))
         ae = np.abs(e_um)
+        at = None if e_true_um is None else np.abs(e_true_um)
         return cls(
             mae_um=float(ae.mean()),
             rmse_um=float(np.sqrt(np.mean(e_um**2))),
@@ -52,6 +63,8 @@ class TrackingMetrics:
             mae_last_period_um=float(ae[-n_last:].mean()),
             u_min_v=float(u_v.min()),
             u_max_v=float(u_v.max()),
+            mae_true_um=None if at is None else float(at.mean()),
+            mae_true_last_period_um=None if at is None else float(at[-n_last:].mean()),
         )
 
 
@@ -66,7 +79,8 @@ class TrackingResult:
     traces : dict of str to ndarray, each shape (K,)
         ``t`` (s), ``x_d``, ``x``, ``e`` (µm), ``u``, ``u_applied`` (V) and the
         controller's parts (``u1``, ``u2``, ``u3`` in V, ``d_hat`` in V/s^2,
-        ``f_hat`` in V/s) where it has them.  ``x`` is the ADC reading.
+        ``f_hat`` in V/s) where it has them.  ``x`` is the ADC reading,
+        ``x_true`` (µm) the true, noise-free position it was taken of.
     metrics : TrackingMetrics
     attrs : dict
         Run attributes for provenance (gains, dt, seed, ...).
@@ -84,11 +98,12 @@ class TrackingResult:
         return f"{self.controller}_w{self.omega_rad_s:g}"
 
 
-def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples):
+def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples, x_true: np.ndarray | None = None):
     """Run a controller against the virtual stage over a sampled reference.
 
     Both are used from their current state (call ``reset()`` first for a
-    fresh run).  Noise comes from the stage's generator.
+    fresh run).  Noise comes from the stage's generator.  ``x_true``, if
+    given (shape (K,)), receives the true position in sensor V at each reading.
 
     Returns
     -------
@@ -103,9 +118,10 @@ def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples):
     h = stage.physics.hysteresis
     x, u, ua = np.zeros(n), np.zeros(n), np.zeros(n)
     parts = np.zeros((len(PARTS), n))
+    xt = np.zeros(n) if x_true is None else x_true
     done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, stage.noise(n),
                        ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
-                       rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts)
+                       rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts, xt)
     stage.k += done
     return x, u, ua, parts, int(done)
 
@@ -155,7 +171,8 @@ def run_tracking(
 
     stage = VirtualStage(build_stage_physics(cfg.stage, dt), seed=cfg.stage.seed)
     ctrl = make_controller(gains, cfg.model, dt, ref.period_s, hysteresis, cfg.stage.amplifier_input_v)
-    x, u, ua, parts, done = run_closed_loop(stage, ctrl, rs)
+    x_true = np.zeros(n)
+    x, u, ua, parts, done = run_closed_loop(stage, ctrl, rs, x_true)
     if done < n:
         raise SimulationError(
             f"{controller} at {omega_rad_s:g} rad/s diverged at t = {done * dt:.4f} s "
@@ -164,7 +181,8 @@ def run_tracking(
     x_um = x * UM_PER_V
     xd_um = rs.x_d * UM_PER_V
     e_um = x_um - xd_um
-    traces = {"t": rs.t_s, "x_d": xd_um, "x": x_um, "e": e_um, "u": u, "u_applied": ua}
+    xt_um = x_true * UM_PER_V
+    traces = {"t": rs.t_s, "x_d": xd_um, "x": x_um, "e": e_um, "x_true": xt_um, "u": u, "u_applied": ua}
     for name in ctrl.part_names:
         traces[name] = parts[PARTS.index(name)]
     g = gains
@@ -178,5 +196,5 @@ def run_tracking(
         "stage_seed": cfg.stage.seed,
         "feedforward": "none" if hysteresis is None else str(hysteresis.meta.get("key", "calibrated")),
     }
-    metrics = TrackingMetrics.compute(e_um, u, ref.period_s / dt)
+    metrics = TrackingMetrics.compute(e_um, u, ref.period_s / dt, e_true_um=xt_um - xd_um)
     return TrackingResult(controller, float(omega_rad_s), traces, metrics, attrs)
