@@ -37,7 +37,7 @@ def table(paper_cfg, paper_cal):
 
 @pytest.mark.parametrize("controller", list(EXPECTED))
 def test_mae_in_expected_range(table, controller):
-    for w, expected in zip(OMEGAS, EXPECTED[controller]):
+    for w, expected in zip(OMEGAS, EXPECTED[controller], strict=True):
         mae = table[controller, w].metrics.mae_um
         assert mae == pytest.approx(expected, rel=0.05), (controller, w, mae)
 

@@ -56,8 +56,9 @@ def simulate(
     duration: Annotated[float | None, typer.Option(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
         help="Run length, s (0.001..3600). Default: the config's.")] = None,
-    hysteresis: Annotated[Path | None, typer.Option("--hysteresis", exists=True, dir_okay=False,
-                                                       help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
+    hysteresis: Annotated[Path | None, typer.Option(
+        "--hysteresis", exists=True, dir_okay=False,
+        help="hysteresis.h5 from `calibrate`. Default: calibrate (cached).")] = None,
     out: OutOpt = None,
     report: Annotated[bool, typer.Option("--report/--no-report",
                                          help="Write report.html and figures/ into the run folder.")] = True,
