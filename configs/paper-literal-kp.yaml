@@ -62,6 +62,7 @@ stage:                      # the embedded virtual P-517.3CD stage with E-505 am
 
 calibration:                # static-hysteresis calibration, eq 5-7
   omega_rad_s: 1            # open-loop sinusoid, rad/s
-  periods: 2                # periods run; the first (virgin curve) is discarded
+  periods: 5                # periods run; the first (virgin curve) is discarded, the other 4 averaged
   include_drift: false      # drift off during calibration (see CalibrationConfig)
   tolerance_um: 0.05        # how closely the output must span the trip, µm
+  feedforward: calibrated   # eq 20's table: calibrated (cached) | off | path/to/hysteresis.h5

@@ -16,13 +16,13 @@ from piezoctl.sim.tracking import run_closed_loop, run_tracking
 OMEGAS = (10.0, 30.0, 50.0)
 # MAE over the whole 5-s run with sensor noise, µm, on configs/paper.yaml (eq 60's mismatch:
 # stage a1 = 1650, nominal a1 = 650), as measured when the mismatch was put the paper's
-# way round: EMK 3.130/3.323/3.700, observer 0.0484/0.1751/0.3719, proposed
-# 0.0382/0.0732/0.1196.  The band leaves room for numerical noise across platforms,
+# way round (and calibration averaged 4 periods): EMK 3.126/3.319/3.695, observer
+# 0.0484/0.1752/0.3721, proposed 0.0381/0.0731/0.1194.  The band leaves room for numerical noise across platforms,
 # not for a change of model: the reversed reading gives EMK 4.47 and proposed 0.104 at 50 rad/s.
 EXPECTED = {
-    "emk": (3.130, 3.323, 3.700),
-    "observer": (0.0484, 0.1751, 0.3719),
-    "proposed": (0.0382, 0.0732, 0.1196),
+    "emk": (3.126, 3.319, 3.695),
+    "observer": (0.0484, 0.1752, 0.3721),
+    "proposed": (0.0381, 0.0731, 0.1194),
 }
 
 

@@ -85,7 +85,7 @@ def test_paper_yaml_has_the_papers_numbers():
     assert stage.adc_range_v == stage.dac_range_v == (-10.0, 10.0)
     assert stage.amplifier_input_v == (-2.0, 12.0)
     assert stage.travel_um == (0.0, 100.0)
-    assert cfg.calibration == CalibrationConfig(1.0, 2, False, 0.05)
+    assert cfg.calibration == CalibrationConfig(1.0, 5, False, 0.05, "calibrated")
 
 
 def test_paper_yaml_writes_out_the_defaults():
@@ -330,8 +330,8 @@ def test_referred_gain_and_model_files_load(tmp_path):
     assert cfg.gains["emk"] == GainSet("emk", lam=80.0, alpha=4000.0,
                                        source=str(tmp_path / "gains" / "emk.yaml"))
     assert cfg.gains["proposed"] == replace(paper.gains["proposed"], source=str(GAIN_FILE))
-    assert cfg.model == replace(paper.model, source=str(MODEL_FILE))
-    assert cfg.stage.model == replace(paper.model, source=str(MODEL_FILE))
+    assert cfg.model == replace(paper.stage.model, source=str(MODEL_FILE))  # eq 4 = eq 60's plant
+    assert cfg.stage.model == replace(paper.stage.model, source=str(MODEL_FILE))
 
 
 def test_referred_files_in_configs_are_relative_to_the_config(tmp_path):

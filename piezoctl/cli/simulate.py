@@ -43,7 +43,7 @@ def calibrate(
                f"|A_out/A_in| = {h.a_out_v / h.a_in_v:.4f} (b/a2 = {cfg.model.static_gain:.4f})")
     typer.echo(f"loop width = {100 * result.loop_width_frac:.1f} % of the output range; "
                f"input {result.u_lo_v:.3f}..{result.u_lo_v + result.u_span_v:.3f} V "
-               f"({result.iterations} iterations)")
+               f"({result.iterations} iterations; {result.periods_averaged} steady periods averaged)")
     typer.echo(f"model (8) vs stage loop: max error {result.model_error_um:.3f} µm")
     typer.echo(f"wrote {folder / 'hysteresis.h5'}")
 

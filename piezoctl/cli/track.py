@@ -47,7 +47,8 @@ def track(
                 typer.echo(f"cleared latched fault: {fault.get('reason')}")
         w = cfg.reference.omega_rad_s[0] if omega is None else omega
         dur = cfg.reference.duration_s if duration is None else duration
-        if hysteresis is None and device.partition(":")[0] in ("sim", "mock"):
+        if hysteresis is None and (device.partition(":")[0] in ("sim", "mock")
+                                   or cfg.calibration.feedforward != "calibrated"):
             table, origin = load_or_calibrate(cfg, None)
         elif hysteresis is not None:
             table, origin = load_or_calibrate(cfg, hysteresis)

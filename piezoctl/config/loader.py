@@ -31,6 +31,7 @@ from piezoctl.config.reader import (
 )
 from piezoctl.config.schema import (
     CONTROLLERS,
+    FEEDFORWARD_MODES,
     LEARNING_LAWS,
     REFERENCE_SHAPES,
     CalibrationConfig,
@@ -79,7 +80,7 @@ DRIFT_KEYS = ("offset", "amplitude", "omega_rad_s")
 HYSTERESIS_KEYS = ("operators", "loop_width_frac", "max_threshold_frac", "design_trip_um")
 STAGE_KEYS = ("model", "drift", "hysteresis", "noise_v", "seed", "adc_bits", "adc_range_v",
               "dac_bits", "dac_range_v", "amplifier_input_v", "travel_um")
-CALIBRATION_KEYS = ("omega_rad_s", "periods", "include_drift", "tolerance_um")
+CALIBRATION_KEYS = ("omega_rad_s", "periods", "include_drift", "tolerance_um", "feedforward")
 
 _DT = Interval(lo=0, hi=0.01, lo_open=True)
 _SMOOTHING = Interval(lo=0, hi=1, lo_open=True)
@@ -195,7 +196,7 @@ def _config(reader: Reader, root: yaml.Node, base_dir: Path) -> Config:
     stage_section = top.section("stage", STAGE_KEYS)
     stage = _stage(stage_section, base_dir)
     _check_span(reader, reference, stage, reference_section, stage_section, top)
-    calibration = _calibration(top.section("calibration", CALIBRATION_KEYS))
+    calibration = _calibration(top.section("calibration", CALIBRATION_KEYS), base_dir)
     device = _device(top.section("device", DEVICE_KEYS))
     identification = _identification(top.section("identification", IDENTIFICATION_KEYS))
     compare = _compare(top.section("compare", COMPARE_KEYS))
@@ -397,7 +398,7 @@ def _hysteresis(section: Section | None) -> HysteresisConfig:
     )
 
 
-def _calibration(section: Section | None) -> CalibrationConfig:
+def _calibration(section: Section | None, base_dir: Path) -> CalibrationConfig:
     default = CalibrationConfig()
     if section is None:
         return default
@@ -406,7 +407,31 @@ def _calibration(section: Section | None) -> CalibrationConfig:
         periods=section.integer("periods", default.periods, Interval(lo=2)),
         include_drift=section.boolean("include_drift", default.include_drift),
         tolerance_um=section.number("tolerance_um", default.tolerance_um, POSITIVE),
+        feedforward=_feedforward(section, base_dir, default.feedforward),
     )
+
+
+def _feedforward(section: Section, base_dir: Path, default: str) -> str:
+    """``calibration.feedforward``: calibrated, off (YAML's bare ``off`` is false), or a hysteresis.h5."""
+    if "feedforward" not in section.nodes:
+        return default
+    node, path = section.nodes["feedforward"], section.sub("feedforward")
+    value = section.reader.value(node, path)
+    if value is NO_VALUE:
+        return default
+    if value is False:
+        return "off"
+    if value in FEEDFORWARD_MODES:
+        return value
+    allowed = "calibrated, off, or the path (relative to the config) of a hysteresis.h5"
+    if not isinstance(value, str) or not value:
+        section.reader.report(line_of(node), path, "expected calibrated, off or a file path", allowed, value)
+        return default
+    name = base_dir / value
+    if not name.is_file():
+        section.reader.report(line_of(node), path, f"refers to a missing file {name}", allowed, value)
+        return default
+    return str(name.resolve())
 
 
 def _check_span(reader: Reader, reference: ReferenceConfig, stage: StageConfig,

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 CONTROLLERS = ("emk", "observer", "proposed", "pid")
 LEARNING_LAWS = ("continuous", "literal")
 REFERENCE_SHAPES = ("sine", "triangle", "file")
+FEEDFORWARD_MODES = ("calibrated", "off")
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,8 @@ class CalibrationConfig:
     omega_rad_s : float
         Angular velocity of the open-loop sinusoid, rad/s (the paper: 1).
     periods : int
-        Periods run; the first is discarded (virgin curve), the rest averaged.
+        Periods run; the first is discarded (virgin curve), every other one
+        is averaged phase by phase (default 5: four averaged).
     include_drift : bool
         Whether the stage's drift acts during calibration.  Off by default:
         the paper's d(t) is the drift step of the tracking session, and a
@@ -241,12 +243,19 @@ class CalibrationConfig:
         feedforward would silently cancel it.
     tolerance_um : float
         How closely the output must span the reference's trip, µm.
+    feedforward : str
+        The static-hysteresis feedforward (eq 20) the controllers use:
+        ``calibrated`` (default: calibrate, cached), ``off`` (none: the
+        paper's Section 5 case where h is cancelled exactly needs no table
+        when the stage has no hysteresis), or the absolute path of a
+        ``hysteresis.h5`` (written relative to the config, resolved on reading).
     """
 
     omega_rad_s: float = 1.0
-    periods: int = 2
+    periods: int = 5
     include_drift: bool = False
     tolerance_um: float = 0.05
+    feedforward: str = "calibrated"
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,9 @@ Procedure:
    reference's own shape at ω_c = 1 rad/s, for ``periods`` periods;
 2. adjust ``u_lo`` and ``u_span`` (a few fixed-point iterations) until the
    output spans the reference's trip to within ``tolerance_um``;
-3. discard the first period (the virgin curve), average the rest phase by
-   phase on a uniform grid and smooth lightly (sensor noise);
+3. discard the first period (the virgin curve), average every later complete
+   period phase by phase on a uniform grid (``periods - 1`` of them; the
+   default 5 periods average 4) and smooth lightly (sensor noise);
 4. ``A_in = u_span/2``, ``A_out`` = half the output's span, and
    ``h1(θ) = Y(θ) - |A_out/A_in| U(θ)`` (eq 5).
 
@@ -56,6 +57,8 @@ class CalibrationResult:
         The calibration input's lowest point and span, V.
     iterations : int
         Amplitude/offset iterations needed.
+    periods_averaged : int
+        Steady periods averaged into the loop (every period after the first).
     model_error_um : float
         Largest |model (8) − stage loop| over the steady period, µm
         (see :func:`validate`).
@@ -67,6 +70,7 @@ class CalibrationResult:
     u_lo_v: float
     u_span_v: float
     iterations: int
+    periods_averaged: int = 0
     model_error_um: float = float("nan")
 
     @property
@@ -87,8 +91,11 @@ def loop_width(u: np.ndarray, y: np.ndarray, n_grid: int = 401) -> float:
     return float(np.max(np.abs(y_dn - y_up)) / (y.max() - y.min()))
 
 
-def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int) -> np.ndarray:
-    """Average the samples after ``skip_s`` phase by phase onto an m-point grid."""
+def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int) -> tuple[np.ndarray, int]:
+    """Average the samples after ``skip_s`` phase by phase onto an m-point grid.
+
+    Returns the smoothed average, shape (m,), and how many complete periods went into it.
+    """
     t = np.arange(y.size) * dt
     keep = t >= skip_s - 1e-12
     theta = omega * t[keep]
@@ -105,7 +112,7 @@ def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int
         count += 1
     if count == 0:
         raise SimulationError("calibration recorded no complete steady period; raise calibration.periods")
-    return uniform_filter1d(acc / count, SMOOTH_POINTS, mode="wrap")
+    return uniform_filter1d(acc / count, SMOOTH_POINTS, mode="wrap"), count
 
 
 def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
@@ -139,13 +146,13 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
     g = cfg.model.static_gain
     u_lo, u_span = lo / g, trip / g
     tol = um_to_v(cal.tolerance_um)
-    for it in range(1, MAX_ITERATIONS + 1):
+    for it in range(1, MAX_ITERATIONS + 1):  # noqa: B007  (it is reported after the loop)
         device.open()
         try:
             y, _ = device.run_open_loop(u_lo + u_span * s_t)
         finally:
             device.close()
-        y_loop = _phase_average(y, w, dt, TWO_PI / w, m)
+        y_loop, averaged = _phase_average(y, w, dt, TWO_PI / w, m)
         y_min, y_max = float(y_loop.min()), float(y_loop.max())
         if abs(y_min - lo) <= tol and abs(y_max - (lo + trip)) <= tol:
             break
@@ -167,11 +174,12 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
     h1 = y_loop - (a_out / a_in) * u_loop
     table = StaticHysteresis(
         h1_v=h1, a_in_v=a_in, a_out_v=a_out,
-        meta={"device": device.identity, "omega_rad_s": w, "trip_um": cfg.reference.trip_um, "offset_um": cfg.reference.offset_um,
-              "shape": cfg.reference.shape, "dt_s": dt, "u_lo_v": u_lo, "u_span_v": u_span},
+        meta={"device": device.identity, "omega_rad_s": w, "trip_um": cfg.reference.trip_um,
+              "offset_um": cfg.reference.offset_um, "shape": cfg.reference.shape, "dt_s": dt,
+              "u_lo_v": u_lo, "u_span_v": u_span, "periods_averaged": averaged},
     )
     table.meta["key"] = calibration_key(cfg)
-    result = CalibrationResult(table, u_loop, y_loop, u_lo, u_span, it)
+    result = CalibrationResult(table, u_loop, y_loop, u_lo, u_span, it, averaged)
     result.model_error_um = validate(cfg, result)
     return result
 
@@ -218,7 +226,7 @@ def validate(cfg: Config, result: CalibrationResult) -> float:
     h = mdl.b * hyst.kappa * hyst.H(theta)
     x = simulate_model8(mdl.a1, mdl.a2, mdl.b, dt, u, h)
     m = result.y_loop_v.size
-    x_loop = _phase_average(x, w, dt, TWO_PI / w, m)
+    x_loop, _ = _phase_average(x, w, dt, TWO_PI / w, m)
     return float(np.max(np.abs(x_loop - result.y_loop_v)) * UM_PER_V)
 
 
@@ -233,6 +241,7 @@ def calibration_key(cfg: Config) -> str:
         "stage": asdict(cfg.stage),
         "calibration": asdict(cfg.calibration),
     }
+    relevant["calibration"].pop("feedforward", None)  # what uses the table, not what makes it
     relevant["stage"]["model"].pop("source", None)
     text = json.dumps(relevant, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -257,26 +266,41 @@ def hysteresis_file_for(cfg: Config, hysteresis_file: Path | None = None,
                         cache_dir: Path | None = None) -> Path | None:
     """The hysteresis.h5 (with its loop) behind :func:`load_or_calibrate`'s table for ``cfg``.
 
-    ``hysteresis_file`` itself if given, else the cache entry (calibrating
-    first if it is missing); None if the cache could not be written.
+    ``hysteresis_file`` itself if given, else ``calibration.feedforward``'s
+    file, else the cache entry (calibrating first if it is missing); None if
+    the cache could not be written or the feedforward is ``off``.
     """
     if hysteresis_file is not None:
         return Path(hysteresis_file)
+    mode = cfg.calibration.feedforward
+    if mode == "off":
+        return None
+    if mode != "calibrated":
+        return Path(mode)
     load_or_calibrate(cfg, None, cache_dir)
     cache = (cache_dir or default_cache_dir()) / f"hysteresis-{calibration_key(cfg)}.h5"
     return cache if cache.exists() else None
 
 
 def load_or_calibrate(cfg: Config, hysteresis_file: Path | None = None,
-                      cache_dir: Path | None = None) -> tuple[StaticHysteresis, str]:
+                      cache_dir: Path | None = None) -> tuple[StaticHysteresis | None, str]:
     """The static hysteresis for ``cfg``: from a file, the cache, or a fresh calibration.
+
+    ``hysteresis_file`` (the command line's ``--hysteresis``) wins; else
+    ``cfg.calibration.feedforward`` decides: ``calibrated`` (the cache, or a
+    fresh calibration), ``off`` (no table) or a hysteresis.h5 to read.
 
     Returns
     -------
-    table : StaticHysteresis
+    table : StaticHysteresis or None
+        None when the feedforward is ``off``.
     origin : str
-        Where it came from (the file read, or ``cache:<key>``/``calibrated:<key>``).
+        Where it came from (the file read, ``off``, or ``cache:<key>``/``calibrated:<key>``).
     """
+    if hysteresis_file is None and cfg.calibration.feedforward != "calibrated":
+        if cfg.calibration.feedforward == "off":
+            return None, "off"
+        hysteresis_file = Path(cfg.calibration.feedforward)
     if hysteresis_file is not None:
         return load_hysteresis(Path(hysteresis_file)), str(hysteresis_file)
     key = calibration_key(cfg)
