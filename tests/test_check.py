@@ -243,3 +243,125 @@ def test_q_filter_does_not_change_the_check(tmp_path):
     plain = check_config(load_config(PAPER), ["proposed"]).gains[0]
     assert q.spectral_radius == pytest.approx(plain.spectral_radius, rel=1e-12)
     assert invoke("check", cfg).exit_code == 0
+
+
+# --- the learning memory, period to period (issue 14 item 4) --------------------------------------
+
+WHOLE_W = 2 * math.pi / (1250 * 1e-4)  # 50.265 rad/s: T = 1250 ΔT exactly
+
+
+def linear_stage(cfg):
+    """The config's stage without hysteresis, drift, noise, converters or clamps: the linear loop."""
+    s = cfg.stage
+    return dataclasses.replace(
+        s, noise_v=0.0, adc_bits=0, dac_bits=0, amplifier_input_v=(-1e9, 1e9), adc_range_v=(-1e9, 1e9),
+        dac_range_v=(-1e9, 1e9), drift=dataclasses.replace(s.drift, offset=0.0, amplitude=0.0),
+        hysteresis=dataclasses.replace(s.hysteresis, loop_width_frac=0.0))
+
+
+def test_per_period_growth_matches_a_long_simulation(paper_cfg):
+    # Independent of the z-domain formula: run the real fused loop (kernel and stage) for
+    # 800 periods from a seeded first period and watch each harmonic of the memory f̂.
+    from piezoctl.controllers import make_controller
+    from piezoctl.controllers.analysis import period_growth
+    from piezoctl.controllers.law import PARTS
+    from piezoctl.models.stage import VirtualStage, build_stage_physics
+    from piezoctl.sim.loop import closed_loop
+
+    n_per, periods, dt = 1250, 800, paper_cfg.dt_s
+    stage_cfg = linear_stage(paper_cfg)
+    phys = build_stage_physics(stage_cfg, dt)
+    assert phys.hysteresis.w0 == 1.0
+    stage = VirtualStage(phys)
+    g = paper_cfg.gains["proposed"]
+    ctrl = make_controller(g, paper_cfg.model, dt, n_per * dt, None, (-1e9, 1e9))
+    n = periods * n_per
+    zero = np.zeros(n)
+    noise = np.zeros(n)
+    noise[:n_per] = np.random.default_rng(1).standard_normal(n_per) * 1e-3  # the seed
+    x, u, ua, xt = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    parts = np.zeros((len(PARTS), n))
+    h = phys.hysteresis
+    done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, noise,
+                       ctrl.params, ctrl.state, ctrl.memory, ctrl.table, zero, zero, zero, zero,
+                       x, u, ua, parts, xt)
+    assert done == n
+    spectrum = np.abs(np.fft.rfft(parts[PARTS.index("f_hat")].reshape(periods, n_per), axis=1))
+    j1, j2 = 300, periods - 1
+    measured = (spectrum[j2] / spectrum[j1]) ** (1.0 / (j2 - j1))
+    # The analysis on the harmonics of 1/T: θ_m = 2π m / N for m = 0..N/2.
+    pg = period_growth(g, paper_cfg.model, dt, n_per * dt, stage_cfg.model, q_filter_hz=0.0,
+                       points=n_per // 2 + 1)
+    m_star = int(np.argmax(pg.growth))
+    assert pg.divergent and pg.peak == pytest.approx(1.0013, abs=1e-4)
+    assert pg.freq_hz[m_star] == pytest.approx(m_star / (n_per * dt))
+    assert int(np.argmax(measured)) == m_star  # the fastest-growing harmonic is the predicted one
+    assert measured[m_star] == pytest.approx(pg.growth[m_star], abs=2e-7)
+    # Growing harmonics around it agree as well.
+    for m in (100, m_star - 20, m_star + 20):
+        assert measured[m] == pytest.approx(pg.growth[m], abs=1e-5), m
+
+
+def test_check_flags_whole_sample_period_and_the_q_filter_clears_it(tmp_path):
+    plain = tmp_path / "whole.yaml"
+    plain.write_text(f"reference: {{omega_rad_s: [50, {WHOLE_W!r}]}}\n")
+    rep = check_config(load_config(plain), ["proposed"])
+    assert rep.gains[0].ok  # stable per sample ...
+    frac, whole = rep.learning
+    assert not frac.divergent and frac.growth < 1.0 and not frac.whole_sample_period
+    assert whole.divergent and whole.whole_sample_period  # ... but not per period
+    assert whole.growth == pytest.approx(1.0015, abs=1e-4) and 1000 < whole.growth_hz < 2000
+    assert whole.other_q_filter_hz == 500.0 and whole.other_growth < 1.0
+    assert not rep.ok
+    r = invoke("check", plain, "-c", "proposed")
+    assert r.exit_code == 1
+    line = next(ln for ln in r.output.splitlines() if "50.2655 rad/s (T = 1250.00 ΔT" in ln)
+    assert "a whole number of samples" in line
+    assert "STABLE per sample but SLOWLY DIVERGENT per period" in line and "q_filter_hz: 500 fixes it" in line
+    assert "q_filter_hz: 500 in the gain set stops it" in r.output.strip().splitlines()[-1]
+    # With the Q-filter in the gain set the same case is clean.
+    q = tmp_path / "q.yaml"
+    q.write_text(f"reference: {{omega_rad_s: [{WHOLE_W!r}]}}\ngains:\n"
+                 "  proposed: {lambda: 90, alpha: 4130, k1: 530, kp: 6000, kq: 19, q_filter_hz: 500}\n")
+    rep = check_config(load_config(q))
+    assert rep.ok and not rep.learning[0].divergent and rep.learning[0].other_growth > 1.0
+    r = invoke("check", q)
+    assert r.exit_code == 0 and "decays every period with q_filter_hz = 500" in r.output
+
+
+def test_simulate_warns_on_a_slowly_divergent_memory(tmp_path):
+    r = invoke("simulate", "-c", "proposed", "-w", WHOLE_W, "-d", 0.2, "--out", tmp_path / "w", "--no-report")
+    assert r.exit_code == 0, r.output
+    warnings = [ln for ln in r.output.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "learning memory grows" in warnings[0] and "q_filter_hz: 500" in warnings[0]
+
+
+def test_reversed_mismatch_reproduces_the_reviews_figures():
+    # The review that filed issue 14 derived, in a separate implementation, on the reversed
+    # reading (nominal a1 = 1650, stage a1 = 650): memory growth 0.16 % per period at about
+    # 1.2 kHz for the whole-sample period, and a literal-form bound kp·kq ≈ 13 000 on the
+    # nominal model against 11 800 on the stage's plant.
+    from piezoctl.experiment.check import check_learning
+
+    cfg = load_config(ROOT / "configs" / "paper-reversed-mismatch.yaml")
+    cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, omega_rad_s=(WHOLE_W,)))
+    c = check_learning(cfg, "proposed", WHOLE_W)
+    assert c.growth == pytest.approx(1.0016, abs=1e-4) and c.growth_hz == pytest.approx(1200, rel=0.05)
+    g = check_config(cfg, ["proposed"]).gains[0]
+    assert g.kpkq_bound[0] == pytest.approx(13000, rel=0.01)
+    assert g.kpkq_bound[1] == pytest.approx(11800, rel=0.01)
+
+
+def test_literal_bound_brackets_the_spectral_radius(paper_cfg):
+    # Just below the bound the per-sample loop is stable, just above it is not; on each plant.
+    from piezoctl.controllers.analysis import literal_gain_bound, spectral_radius
+    from piezoctl.experiment.check import small_signal_plant
+
+    g = dataclasses.replace(paper_cfg.gains["proposed"], learning_law="literal")
+    for plant in (None, paper_cfg.stage.model, small_signal_plant(paper_cfg)):
+        bound = literal_gain_bound(g, paper_cfg.model, paper_cfg.dt_s, plant)
+        below = dataclasses.replace(g, kp=0.995 * bound / g.kq)
+        above = dataclasses.replace(g, kp=1.005 * bound / g.kq)
+        assert spectral_radius(below, paper_cfg.model, paper_cfg.dt_s, plant) < 1.0
+        assert spectral_radius(above, paper_cfg.model, paper_cfg.dt_s, plant) > 1.0
+    assert small_signal_plant(paper_cfg).b == pytest.approx(paper_cfg.stage.model.b * 0.7577, rel=1e-4)

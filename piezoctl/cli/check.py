@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import typer
@@ -32,11 +33,48 @@ def _gain_line(g, drift_v_s2: float) -> str:
         word = "STABLE on the nominal model but UNSTABLE on the stage's plant"
     else:
         word = "STABLE"
+    small = ""
+    if g.spectral_radius_small_signal != g.spectral_radius_true_plant:
+        small = (f" ({format_radius(g.spectral_radius_small_signal)} with its small-signal "
+                 f"b = {_sci(g.b_small)})")
     head = (f"{g.controller}: {word}, spectral radius {format_radius(g.spectral_radius)} (margin {g.margin:.3g}) "
-            f"on the nominal model, {format_radius(g.spectral_radius_true_plant)} on the stage's plant; ")
+            f"on the nominal model, {format_radius(g.spectral_radius_true_plant)} on the stage's plant{small}; ")
     if g.stable_true_plant:
-        return head + f"steady error to a {_sci(drift_v_s2)} V/s² drift {round(g.steady_drift_error_um, 3) + 0.0:.3f} µm"
+        e_um = round(g.steady_drift_error_um, 3) + 0.0
+        return head + f"steady error to a {_sci(drift_v_s2)} V/s² drift {e_um:.3f} µm"
     return head + "no steady state"
+
+
+def _bound_line(g) -> str:
+    """The learning's gain on r within one sample against what each plant tolerates."""
+    nominal, stage, small = (f"{b:,.0f}".replace(",", " ") for b in g.kpkq_bound)
+    exceeds = [name for name, b in zip(("nominal model", "stage's plant", "small-signal b"), g.kpkq_bound,
+                                       strict=True) if g.kpkq >= b]
+    tail = f": EXCEEDS the bound on the {', '.join(exceeds)}" if exceeds else ""
+    kpkq = f"{g.kpkq:,.0f}".replace(",", " ") if g.kpkq >= 100 else f"{g.kpkq:.3g}"
+    return (f"  {g.controller}'s learning gain on r within one sample κp·kq = {kpkq}"
+            f"; the per-sample loop is stable up to {nominal} on the nominal model, {stage} on the "
+            f"stage's plant, {small} with its small-signal b{tail}")
+
+
+def _learning_line(c) -> str:
+    """One plain line for a LearningCheck."""
+    whole = ", a whole number of samples" if c.whole_sample_period else ""
+    head = f"  learning memory of {c.controller} at {c.omega_rad_s:g} rad/s (T = {c.period_samples:.2f} ΔT{whole}): "
+    filt = f"q_filter_hz = {c.q_filter_hz:g}" if c.q_filter_hz else "no Q-filter"
+    other = (f"q_filter_hz: {c.other_q_filter_hz:g}" if c.other_q_filter_hz else "without the Q-filter")
+    if not c.divergent:
+        return (head + f"decays every period with {filt} (largest growth factor {c.growth:.5f} per period, at "
+                f"{c.growth_hz:.0f} Hz, {c.growth_plant}); {other}: {c.other_growth:.5f}")
+    periods = math.log(2.0) / math.log(c.growth)
+    seconds = periods * c.period_samples * c.dt_s
+    if c.other_growth <= 1.0 + 1e-9:
+        fix = f"{other} fixes it (largest growth factor {c.other_growth:.5f} per period)"
+    else:
+        fix = f"{other} does not fix it either ({c.other_growth:.5f}); lower q_filter_hz"
+    return (head + f"STABLE per sample but SLOWLY DIVERGENT per period: with {filt} the memory grows "
+            f"{100 * (c.growth - 1):.3g} % per period at {c.growth_hz:.0f} Hz ({c.growth_plant}), doubling every "
+            f"{periods:.0f} periods ({seconds:.0f} s); {fix}")
 
 
 def _envelope_line(e, amp: tuple[float, float]) -> str:
@@ -52,11 +90,15 @@ def _verdict(report) -> str:
                for g in report.gains if not g.stable]
     reasons += [f"{g.controller} is unstable on the stage's plant (spectral radius "
                 f"{format_radius(g.spectral_radius_true_plant)})" for g in report.gains if g.stable and not g.ok]
+    reasons += [f"{c.controller}'s learning memory grows {100 * (c.growth - 1):.3g} % per period at "
+                f"{c.omega_rad_s:g} rad/s ({c.fix} stops it)"
+                for c in report.learning if c.divergent]
     reasons += [f"the reference at {e.omega_rad_s:g} rad/s cannot be reached (u leaves the amplifier input "
                 f"by {-e.headroom_v:.2f} V)" for e in report.envelope if not e.ok]
     if not reasons:
         n = len(report.gains)
-        return (f"ok: {n} gain set{'s' if n != 1 else ''} stable at ΔT = {report.dt_s:g} s "
+        memory = " (and the learning memory per period)" if report.learning else ""
+        return (f"ok: {n} gain set{'s' if n != 1 else ''} stable at ΔT = {report.dt_s:g} s{memory} "
                 f"and the reference fits the amplifier at every ω")
     return "check failed: " + "; ".join(reasons)
 
@@ -78,6 +120,10 @@ def check(
     typer.echo(f"{cfg.source or 'the embedded paper set-up'}, ΔT = {cfg.dt_s:g} s")
     for g in report.gains:
         typer.echo(_gain_line(g, report.drift_v_s2))
+        if g.kpkq_bound:
+            typer.echo(_bound_line(g))
+    for c in report.learning:
+        typer.echo(_learning_line(c))
     for e in report.envelope:
         typer.echo(_envelope_line(e, report.amplifier_input_v))
     typer.echo(f"(u is the nominal model's inverse with the {_sci(report.drift_v_s2)} V/s² drift offset, "
@@ -102,3 +148,22 @@ def warn_if_unstable(cfg, controller: str) -> bool:
                    f"{format_radius(gc.spectral_radius_true_plant)} on the stage's plant; "
                    "running anyway (see `piezoctl check`)", err=True)
     return gc.ok
+
+
+def warn_if_memory_grows(cfg, controller: str, omega_rad_s: float) -> bool:
+    """Print one warning line on stderr if a learning set's memory grows period by period at ω.
+
+    Returns whether it does not.  Such a set is fine for a run of seconds and
+    drifts off over minutes; ``simulate`` and ``compare`` warn and run.
+    """
+    from piezoctl.config.loader import gain_set
+    from piezoctl.experiment.check import check_gain_set, check_learning
+
+    if gain_set(cfg, controller).controller != "proposed" or not check_gain_set(cfg, controller).ok:
+        return True
+    c = check_learning(cfg, controller, omega_rad_s)
+    if c.divergent:
+        typer.echo(f"warning: {controller}'s learning memory grows {100 * (c.growth - 1):.3g} % per period at "
+                   f"{omega_rad_s:g} rad/s ({c.growth_hz:.0f} Hz; stable per sample, slowly divergent per "
+                   f"period); fine for seconds, not for minutes: set {c.fix} (see `piezoctl check`)", err=True)
+    return not c.divergent

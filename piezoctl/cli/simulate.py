@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
-from piezoctl.cli.check import warn_if_unstable
+from piezoctl.cli.check import warn_if_memory_grows, warn_if_unstable
 from piezoctl.errors import PiezoctlError
 
 
@@ -73,6 +73,7 @@ def simulate(
         cfg, text = load(config)
         warn_if_unstable(cfg, controller.value)
         w = cfg.reference.omega_rad_s[0] if omega is None else omega
+        warn_if_memory_grows(cfg, controller.value, w)
         table, origin = load_or_calibrate(cfg, hysteresis)
         result = run_tracking(cfg, controller.value, w, table, duration)
         folder = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
