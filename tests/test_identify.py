@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from piezoctl.cli import app
 from piezoctl.config import Config, default_gains, load_config
-from piezoctl.config.schema import DriftConfig, ModelParams
+from piezoctl.config.schema import DriftConfig, IdentificationConfig, ModelParams
 from piezoctl.devices.sim import make_sim
 from piezoctl.experiment.identify import identify_device, record_sweep, sweep_input
 from piezoctl.identify.datafile import load_recording
@@ -102,7 +102,9 @@ def test_data_files_give_the_same_model(recording, tmp_path):
     for name in ("rec.mat", "rec.csv", "rec.h5", "rec73.mat"):
         got = identify_recording(load_recording(tmp_path / name), cfg.identification)
         for a, b in ((got.a1, ref.a1), (got.a2, ref.a2), (got.b, ref.b)):
-            assert a == pytest.approx(b, rel=1e-9), name
+            # The time step read from a time column differs from 1e-4 in the last bits, which the
+            # time-domain refinement's tolerance (1e-12 on the cost) carries into the 1e-9 range.
+            assert a == pytest.approx(b, rel=1e-7), name
     r = invoke("identify", "--data", tmp_path / "rec.mat", "--band", 2, 2000, "--out", tmp_path / "run")
     assert r.exit_code == 0, r.output
     assert load_config(tmp_path / "run" / "config.yaml").identification.band_hz == (2.0, 2000.0)
@@ -202,3 +204,133 @@ def test_options_and_config_section(tmp_path):
     r = invoke("identify", "--band", 1, 6000, "--out", tmp_path / "x")
     assert r.exit_code == 2 and "Nyquist" in r.output
     assert invoke("identify", "--help").exit_code == 0
+
+
+# -- the whole record, honest gates and errors (issue 14 items 1-2) ------------------------------
+
+from scipy import signal as _signal  # noqa: E402
+
+from piezoctl.experiment.identify import chirp_phase  # noqa: E402
+from piezoctl.identify.frf import Recording, coherence_limit, estimate_frf, segment_starts  # noqa: E402
+
+DT = 1e-4
+
+
+def synthetic(wn_hz, zeta, gain, duration_s=12.0, band=(2.0, 2000.0), chirp_top=None, noise_v=2e-3, seed=0):
+    """A known second-order system (not the paper's) driven by a 0.1 V log chirp around 3 V, 2 mV noise."""
+    wn = 2 * np.pi * wn_hz
+    a1, a2 = 2 * zeta * wn, wn**2
+    b = gain * a2
+    t = np.arange(int(round(duration_s / DT))) * DT
+    top = band[1] if chirp_top is None else chirp_top
+    u = 3.0 + 0.1 * np.sin(chirp_phase(t, band[0], top, duration_s))
+    sysd = _signal.cont2discrete(_signal.tf2ss([b], [1.0, a1, a2]), DT, method="zoh")
+    y = _signal.dlsim(sysd, u - 3.0)[1][:, 0] + 1.5 + np.random.default_rng(seed).normal(0, noise_v, u.size)
+    return t, u, y, (a1, a2, b)
+
+
+def read_model(folder):
+    import yaml
+
+    return yaml.safe_load((folder / "model.yaml").read_text())
+
+
+@pytest.mark.parametrize("fmt", ["csv", "mat"])
+def test_data_file_of_a_known_system_is_recovered_within_0_1_percent(tmp_path, fmt):
+    t, u, y, truth = synthetic(430.0, 0.35, 1.25)
+    path = tmp_path / f"rec.{fmt}"
+    if fmt == "csv":
+        np.savetxt(path, np.column_stack([t, u, y]), delimiter=",", header="t_s,u,y", comments="", fmt="%.17g")
+    else:
+        scipy.io.savemat(path, {"dt": DT, "u": u[:, None], "y": y[:, None]})
+    r = invoke("identify", "--data", path, "--band", 2, 2000, "--out", tmp_path / "run")
+    assert r.exit_code == 0, r.output
+    m = read_model(tmp_path / "run")
+    for key, true in zip(("a1", "a2", "b"), truth, strict=True):
+        assert m[key] == pytest.approx(true, rel=1e-3), key
+        assert abs(m[key] - true) < 3 * m[f"{key}_se"] + 1e-12, key  # the SE is honest too
+    assert m["frf_fit_percent"] > 95 and m["fit_percent"] > 90
+    assert "covering all 120000 samples" in r.output and "warning" not in r.output
+
+
+@pytest.mark.parametrize("segment_s", [0.0, 0.5, 0.25])
+def test_lightly_damped_peak_a1_error_within_twice_its_se(segment_s):
+    # ζ = 0.02 at 800 Hz: the Welch windows bias H1 at the peak by several SE and the bias moves
+    # with the segment; the time-domain refinement removes it, whatever the segment.
+    _, u, y, (a1, a2, b) = synthetic(800.0, 0.02, 0.8)
+    s = IdentificationConfig(band_hz=(2.0, 2000.0), segment_s=segment_s)
+    ident = identify_recording(Recording(u, y, DT, "zeta002"), s)
+    assert ident.refined
+    assert abs(ident.a1 - a1) < 2 * ident.a1_se
+    assert abs(ident.a2 - a2) < 2 * ident.a2_se + 1e-9 * a2
+    assert abs(ident.b - b) < 2 * ident.b_se
+    assert ident.a1_se < 1e-3 * a1  # and the SE is small: the test has teeth
+
+
+def test_segments_cover_the_whole_record_and_are_counted():
+    for k, nper in ((120000, 32768), (100000, 32768), (65536, 32768), (200000, 4096)):
+        starts = segment_starts(k, nper)
+        assert starts[0] == 0 and starts[-1] + nper == k  # the last sample is analysed
+        assert np.all(np.diff(starts) <= nper // 2)
+    _, u, y, _ = synthetic(430.0, 0.35, 1.25)
+    frf = estimate_frf(Recording(u, y, DT), (2.0, 2000.0))
+    # 120000 samples in 16384-sample segments (3 periods of 2 Hz): ceil((120000 - 16384) / 8192) + 1 = 14.
+    assert frf.segment == 16384 and frf.averages == segment_starts(u.size, frf.segment).size == 14
+    assert 10 < frf.averages_effective < frf.averages
+    # The top of the chirp, which ends the record, is measured: the old fixed-step Welch dropped
+    # the last 5312 samples (1471..2000 Hz here).  Only the last ~600 samples (1934..2000 Hz),
+    # where the last segment's Hann window is below 1 %, stay under the input-power floor in H1
+    # (the time-domain refinement still uses them).
+    assert frf.supported_hz[1] > 0.95 * 2000 and frf.band_warning() == ""
+
+
+def test_coherence_gate_accounts_for_the_number_of_averages():
+    # u and y independent: every coherence is noise.  P(γ² > x) = (1 - x)^(n-1).
+    rng = np.random.default_rng(7)
+    n_seg, nper = 7, 2048
+    k = (n_seg + 1) * nper // 2
+    rec = Recording(rng.normal(size=k), rng.normal(size=k), DT)
+    frf = estimate_frf(rec, (10.0, 4000.0), segment_s=nper * DT)
+    assert frf.averages == n_seg
+    n = frf.averages_effective
+    # A fixed gate of 0.5 passes a noticeable share of pure-noise bins at so few averages ...
+    assert np.mean(frf.coherence > 0.5) > 0.01
+    assert np.mean(frf.coherence > 0.5) == pytest.approx(0.5 ** (n - 1), rel=0.5)
+    # ... the gate from the number of averages passes about 1e-3 of them.
+    assert frf.coherence_limit == pytest.approx(1 - 1e-3 ** (1 / (n - 1))) == coherence_limit(n)
+    assert np.mean(frf.coherence > frf.coherence_limit) < 5e-3
+
+
+def test_band_beyond_the_excitation_is_warned_and_left_out(tmp_path):
+    # The chirp stops at 1471 Hz, the band asks for 2000 Hz.
+    t, u, y, truth = synthetic(430.0, 0.35, 1.25, chirp_top=1471.0)
+    path = tmp_path / "short.csv"
+    np.savetxt(path, np.column_stack([t, u, y]), delimiter=",", header="t,u,y", comments="", fmt="%.17g")
+    r = invoke("identify", "--data", path, "--band", 2, 2000, "--out", tmp_path / "run")
+    assert r.exit_code == 0, r.output
+    warnings = [ln for ln in r.output.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "excites only" in warnings[0] and "..14" in warnings[0]
+    m = read_model(tmp_path / "run")
+    assert m["frf_fit_percent"] > 95  # no unexcited garbage bins in the fit
+    for key, true in zip(("a1", "a2", "b"), truth, strict=True):
+        assert m[key] == pytest.approx(true, rel=1e-3), key
+
+
+@pytest.mark.parametrize("name, make, needle", [
+    ("empty.mat", lambda p: p.write_bytes(b""), "empty file (0 bytes)"),
+    ("junk.mat", lambda p: p.write_bytes(bytes(range(100))), "cannot read MATLAB file"),
+    ("dt0.h5", None, "dt = 0.0 s; needed: a sampling period > 0 s"),
+])
+def test_unreadable_data_files_are_one_line(tmp_path, name, make, needle):
+    # issue 15 item 14: an empty .mat gave MatReadError, an HDF5 with dt = 0 ZeroDivisionError.
+    path = tmp_path / name
+    if make is None:
+        with h5py.File(path, "w") as f:
+            f["u"], f["y"], f["dt"] = np.sin(np.arange(5000.0)), np.cos(np.arange(5000.0)), 0.0
+    else:
+        make(path)
+    r = invoke("identify", "--data", path, "--out", tmp_path / "run")
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.output
+    assert "Traceback" not in r.output and not (tmp_path / "run").exists()

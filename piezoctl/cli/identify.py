@@ -114,7 +114,15 @@ def _print(ident, who: str, folder: Path) -> None:
     res = ", ".join(f"{wn:.6g} rad/s ({wn / (2 * np.pi):.4g} Hz, ζ = {z:.3g})" for wn, z in m.resonances())
     typer.echo(f"  modes: {res}; static gain {ident.static_gain:.5g} V/V; delay {m.delay_s:.3g} s"
                + (f" ± {fit.delay_se_s:.2g} s" if ident.settings.fit_delay else ""))
+    gate = max(ident.settings.min_coherence, frf.coherence_limit)
     typer.echo(f"  fit {ident.fit_percent:.2f} % (time domain, NRMSE), {fit.frf_fit_percent:.2f} % (FRF); "
                f"worst coherence {ident.worst_coherence:.3g}; fitted {int(fit.used.sum())} of {frf.freq_hz.size} "
-               f"points with coherence >= {ident.settings.min_coherence:g} ({100 * fit.coverage:.0f} % of the band)")
+               f"points with coherence >= {gate:.3g} ({100 * fit.coverage:.0f} % of the band)")
+    typer.echo(f"  H1 from {frf.averages} segments of {frf.segment} samples covering all {rec.u.size} samples "
+               f"({frf.averages_effective:.1f} independent averages; noise passes coherence {frf.coherence_limit:.3g} "
+               "with probability 1e-3)"
+               + ("; refined on the recorded input in the time domain (output error), whose standard errors "
+                  "are given" if ident.refined else "; time-domain refinement not kept"))
+    for w in ident.warnings:
+        typer.echo(f"warning: {w}", err=True)
     typer.echo(f"wrote {folder / 'model.yaml'} (device: {who})")

@@ -101,7 +101,12 @@ def write_frf(path: Path, ident: Identification, device: str) -> None:
         f.attrs["den_se"] = ident.fit.den_se
         f.attrs["dt_s"] = frf.dt_s
         f.attrs["averages"] = frf.averages
+        f.attrs["averages_effective"] = frf.averages_effective
         f.attrs["min_coherence"] = ident.settings.min_coherence
+        f.attrs["coherence_gate"] = max(ident.settings.min_coherence, frf.coherence_limit)
+        f.attrs["excited_lo_hz"], f.attrs["excited_hi_hz"] = frf.supported_hz
+        f.attrs["used"] = ident.fit.used.astype(np.int8)
+        f.attrs["refined_time_domain"] = int(ident.refined)
         f.attrs["source"] = ident.recording.source
         fr = _dataset(f, "freq_hz", frf.freq_hz, "Hz", "frequency")
         fr.make_scale("freq_hz")
@@ -143,7 +148,8 @@ def model_yaml(ident: Identification, device: str, data: str) -> str:
             f"a1: {_num(s['a1'])}                # damping, 1/s",
             f"a2: {_num(s['a2'])}                # stiffness, 1/s^2",
             f"b: {_num(s['b'])}                 # input gain, sensor V/s^2 per V",
-            f"a1_se: {_num(s['a1_se'])}          # standard errors (from the Jacobian at the optimum)",
+            f"a1_se: {_num(s['a1_se'])}          # standard errors, sigma^2 (J'J)^-1 of the "
+            + ("time-domain output error" if ident.refined else "frequency-domain fit"),
             f"a2_se: {_num(s['a2_se'])}",
             f"b_se: {_num(s['b_se'])}",
         ]

@@ -110,6 +110,9 @@ def _to_recording(series: dict, path: str) -> Recording:
         if step is None or np.size(step) != 1:
             raise IdentifyError(f"{path}: no time found; needed: {NAMES_HELP}")
         dt = float(np.ravel(step)[0])
+        if not (np.isfinite(dt) and dt > 0):
+            raise IdentifyError(f"{path}: {ks} = {dt!r} s; needed: a sampling period > 0 s "
+                                "(or a time series t, s)")
     if u.size != y.size:
         raise IdentifyError(f"{path}: u has {u.size} samples, {ky} {y.size}; needed: equal lengths")
     return Recording(u=u, y=y, dt_s=dt, source=path)
@@ -163,12 +166,15 @@ def _read_hdf5(path: Path) -> dict:
 
 def _read_mat(path: Path) -> dict:
     from scipy.io import loadmat
+    from scipy.io.matlab import MatReadError
 
+    if path.stat().st_size == 0:
+        raise IdentifyError(f"{path}: empty file (0 bytes); needed: a .mat file (v4-v7.3) with u, y and t or dt")
     try:
         data = loadmat(path, squeeze_me=False)
     except NotImplementedError:  # v7.3 without the HDF5 signature found above
         raise IdentifyError(f"{path}: MATLAB v7.3 file that is not valid HDF5; needed: a readable .mat") from None
-    except (ValueError, OSError, TypeError) as exc:
+    except (MatReadError, ValueError, OSError, TypeError, KeyError, IndexError) as exc:
         raise IdentifyError(f"{path}: cannot read MATLAB file ({exc}); needed: a .mat file (v4-v7.3)") from None
     return {k: v for k, v in data.items() if not k.startswith("__")}
 

@@ -77,6 +77,18 @@ class FitResult:
     nfev: int
 
 
+def gate_coherence(frf: FrequencyResponse, min_coherence: float) -> float:
+    """The coherence a bin needs to be fitted: ``min_coherence`` or the noise limit of the averages."""
+    return max(float(min_coherence), float(frf.coherence_limit))
+
+
+def _gate_why(frf: FrequencyResponse, min_coherence: float) -> str:
+    if frf.coherence_limit > min_coherence:
+        return (f"the level noise passes with probability 1e-3 at {frf.averages_effective:.1f} effective "
+                f"averages, above min_coherence {min_coherence:g}")
+    return "min_coherence"
+
+
 def coherence_weights(coherence: np.ndarray) -> np.ndarray:
     """``γ²/(1 − γ²)``, the inverse relative variance of H1 (per average), capped."""
     g = np.clip(coherence, 0.0, MAX_COHERENCE)
@@ -162,17 +174,20 @@ def fit_model(frf: FrequencyResponse, order: int = 2, zeros: int = 0, delay_s: f
     if not (n >= 1 and 0 <= m < n):
         raise IdentifyError(f"order {n} with {m} zeros; needed: order >= 1 and 0 <= zeros < order")
     p = n + m + 1 + int(fit_delay)
-    used = (frf.coherence >= min_coherence) & (np.abs(frf.h) > 0)
+    gate = gate_coherence(frf, min_coherence)
+    supported = frf.supported if frf.supported is not None else np.ones(frf.freq_hz.size, bool)
+    used = (frf.coherence >= gate) & (np.abs(frf.h) > 0) & supported
     if used.sum() < max(5 * p, 10):
         raise IdentifyError(
             f"only {int(used.sum())} of {frf.freq_hz.size} points in {frf.band_hz[0]:g}..{frf.band_hz[1]:g} Hz "
-            f"have coherence >= {min_coherence:g} (worst {frf.worst_coherence:.3f}); needed: >= {max(5 * p, 10)} "
-            "for this model: raise the excitation amplitude, lengthen the record, or narrow the band")
+            f"have coherence >= {gate:.3g} ({_gate_why(frf, min_coherence)}; worst {frf.worst_coherence:.3f}) "
+            f"and input power; needed: >= {max(5 * p, 10)} for this model: raise the excitation amplitude, "
+            "lengthen the record, or narrow the band")
     inv_f = 1.0 / frf.freq_hz  # each bin's share of the log-frequency axis
     coverage = float(inv_f[used].sum() / inv_f.sum())
     if coverage < min_coverage:
         raise IdentifyError(
-            f"coherence >= {min_coherence:g} over only {100 * coverage:.0f} % of {frf.band_hz[0]:g}.."
+            f"coherence >= {gate:.3g} over only {100 * coverage:.0f} % of {frf.band_hz[0]:g}.."
             f"{frf.band_hz[1]:g} Hz (log scale; worst {frf.worst_coherence:.3g}, median "
             f"{np.median(frf.coherence):.3g}); needed: >= {100 * min_coverage:.0f} %: raise the excitation "
             "amplitude_v, lengthen duration_s, narrow band_hz to where the stage responds, or check the "

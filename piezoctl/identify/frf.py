@@ -1,13 +1,32 @@
 """Frequency-response estimate H1 with its coherence, from an input/output record.
 
 H1 is the ratio of averaged cross- and auto-spectra (Welch: Hann window,
-50 % overlap, each segment's mean removed),
+each segment's trend removed),
 
     H1(f) = S_uy(f) / S_uu(f),     γ²(f) = |S_uy|² / (S_uu S_yy),
 
 which is unbiased by output noise; γ² says which part of the output power is
 explained linearly by the input (1: all of it).  The record's mean and, with
 ``detrend='linear'`` per segment, a slow drift do not enter H1.
+
+**The whole record.**  The segments are spread evenly from the first sample
+to the last, overlapping by at least half a segment, so that no sample is
+left out: a chirp puts the top of its band at the very end of the record,
+which a Welch estimate with a fixed 50 % step drops.  ``averages`` is the
+number of segments, ``averages_effective`` the number of independent
+averages they are worth (overlapping Hann segments are correlated).
+
+**Coherence and the number of averages.**  With n independent averages the
+estimated γ² of a bin where the output is pure noise exceeds x with
+probability (1 − x)^(n−1) (Carter, Knapp & Nuttall 1973): with 6 averages,
+0.5 is passed by 3 % of noise bins.  :func:`coherence_limit` gives the level
+that noise passes with probability :data:`NOISE_FALSE_PASS`; the fit gates
+on the larger of it and ``min_coherence``.
+
+**Supported band.**  Bins where the input carries (almost) no power cannot
+be measured, whatever their coherence: they are marked unsupported
+(``S_uu`` more than :data:`SUPPORT_DB` below its median over the band) and
+left out; a band reaching beyond what the input excites is reported.
 """
 
 from __future__ import annotations
@@ -21,6 +40,10 @@ from piezoctl.identify.model import IdentifyError
 
 #: Fewest Welch averages for which a coherence means anything.
 MIN_AVERAGES = 4
+#: Probability with which a bin of pure noise may pass the coherence gate.
+NOISE_FALSE_PASS = 1e-3
+#: Input power this far (dB) below its median over the band marks a bin as not excited.
+SUPPORT_DB = 40.0
 
 
 @dataclass(frozen=True)
@@ -75,6 +98,13 @@ class FrequencyResponse:
         The analysis band (lo, hi), Hz.
     dt_s : float
         Sampling period of the record, s.
+    averages_effective : float
+        Independent averages the overlapping segments are worth.
+    supported : ndarray of bool, shape (F,)
+        Bins the input excites (see the module docstring); None: all.
+    coherence_limit : float
+        The coherence pure noise passes with probability
+        :data:`NOISE_FALSE_PASS` at ``averages_effective``.
     """
 
     freq_hz: np.ndarray
@@ -84,6 +114,32 @@ class FrequencyResponse:
     segment: int
     band_hz: tuple[float, float]
     dt_s: float
+    averages_effective: float = float("nan")
+    supported: np.ndarray | None = None
+    coherence_limit: float = 0.0
+
+    @property
+    def supported_hz(self) -> tuple[float, float]:
+        """Lowest and highest excited frequency in the band, Hz (NaN if none)."""
+        sup = self.supported if self.supported is not None else np.ones(self.freq_hz.size, bool)
+        if not sup.any():
+            return float("nan"), float("nan")
+        f = self.freq_hz[sup]
+        return float(f[0]), float(f[-1])
+
+    def band_warning(self) -> str:
+        """A one-line note when the input does not excite the whole band, else ''."""
+        lo, hi = self.supported_hz
+        step = self.freq_hz[1] - self.freq_hz[0] if self.freq_hz.size > 1 else 0.0
+        if not np.isfinite(lo):
+            return ""
+        lo_ok = lo <= max(1.25 * self.band_hz[0], self.band_hz[0] + 3 * step)
+        hi_ok = hi >= min(0.9 * self.band_hz[1], self.band_hz[1] - 3 * step)
+        if lo_ok and hi_ok:
+            return ""
+        return (f"the input excites only {lo:.4g}..{hi:.4g} Hz of the band {self.band_hz[0]:g}.."
+                f"{self.band_hz[1]:g} Hz (input power within {SUPPORT_DB:g} dB of its median); the rest "
+                "is left out of the fit: narrow band_hz (--band) to the excited range")
 
     @property
     def worst_coherence(self) -> float:
@@ -156,7 +212,7 @@ def estimate_frf(rec: Recording, band_hz: tuple[float, float], segment_s: float 
                             f"(dt = {rec.dt_s:g} s); needed: band below {nyq:g} Hz")
     nper = segment_length(lo, rec.dt_s, segment_s)
     k = rec.u.size
-    averages = 2 * (k // nper) - 1 if k >= nper else 0
+    averages = segment_starts(k, nper).size if k >= nper else 0
     if averages < MIN_AVERAGES:
         need_s = (MIN_AVERAGES + 1) / 2 * nper * rec.dt_s
         raise IdentifyError(
@@ -165,13 +221,9 @@ def estimate_frf(rec: Recording, band_hz: tuple[float, float], segment_s: float 
             f"segments (resolution {1 / (nper * rec.dt_s):.3g} Hz for a band from {lo:g} Hz); needed: "
             f">= {MIN_AVERAGES} averages, i.e. a record of >= {need_s:.3g} s, or a higher band "
             "lower end / a shorter segment_s")
-    fs = 1.0 / rec.dt_s
     u = np.asarray(rec.u, dtype=float)
     y = np.asarray(rec.y, dtype=float)
-    kw = dict(fs=fs, window="hann", nperseg=nper, noverlap=nper // 2, detrend=detrend)
-    f, suu = signal.welch(u, **kw)
-    _, syy = signal.welch(y, **kw)
-    _, suy = signal.csd(u, y, **kw)  # conj(U)·Y: H1 = S_uy / S_uu
+    f, suu, syy, suy, averages, n_eff = welch_whole(u, y, nper, rec.dt_s, detrend)
     keep = (f >= lo) & (f <= hi)
     if keep.sum() < 8:
         raise IdentifyError(f"band {lo:g}..{hi:g} Hz holds {int(keep.sum())} frequency points at "
@@ -181,5 +233,80 @@ def estimate_frf(rec: Recording, band_hz: tuple[float, float], segment_s: float 
         coh = np.abs(suy[keep]) ** 2 / (suu[keep] * syy[keep])
     coh = np.nan_to_num(coh, nan=0.0, posinf=0.0)
     h = np.where(np.isfinite(h), h, 0.0)
+    p_in = suu[keep]
+    supported = p_in > np.median(p_in) * 10.0 ** (-SUPPORT_DB / 10.0)
     return FrequencyResponse(freq_hz=f[keep], h=h, coherence=np.clip(coh, 0.0, 1.0),
-                             averages=averages, segment=nper, band_hz=(lo, hi), dt_s=rec.dt_s)
+                             averages=averages, segment=nper, band_hz=(lo, hi), dt_s=rec.dt_s,
+                             averages_effective=n_eff, supported=supported,
+                             coherence_limit=coherence_limit(n_eff))
+
+
+def segment_starts(k: int, nper: int) -> np.ndarray:
+    """First samples of Welch segments covering all ``k`` samples, step at most ``nper // 2``.
+
+    The first segment starts at 0 and the last ends at the record's last sample.
+    """
+    if k <= nper:
+        return np.zeros(1, dtype=int)
+    count = int(np.ceil((k - nper) / (nper // 2))) + 1
+    return np.round(np.linspace(0, k - nper, count)).astype(int)
+
+
+def effective_averages(starts: np.ndarray, window: np.ndarray) -> float:
+    """Independent averages that overlapping windowed segments are worth (Welch 1967, eq 11).
+
+    ``n / (1 + 2 Σ_j (1 − j/n) ρ_j²)`` generalised to uneven steps: ρ between
+    two segments is their windows' normalised overlap.
+    """
+    n = starts.size
+    w2 = float(np.sum(window**2))
+    total = float(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            shift = int(starts[j] - starts[i])
+            if shift >= window.size:
+                break
+            rho = float(np.sum(window[shift:] * window[:window.size - shift])) / w2
+            total += 2.0 * rho**2
+    return n * n / total
+
+
+def coherence_limit(averages_effective: float, false_pass: float = NOISE_FALSE_PASS) -> float:
+    """γ² that a bin of pure noise exceeds with probability ``false_pass``, at n averages.
+
+    P(γ̂² > x) = (1 − x)^(n−1) for uncorrelated u and y, so x = 1 − p^(1/(n−1)).
+    """
+    n = float(averages_effective)
+    if not n > 1.0:
+        return 1.0
+    return float(1.0 - false_pass ** (1.0 / (n - 1.0)))
+
+
+def welch_whole(u: np.ndarray, y: np.ndarray, nper: int, dt_s: float, detrend: str = "linear"):
+    """Welch auto- and cross-spectra over segments that cover the whole record.
+
+    Returns
+    -------
+    f : ndarray, shape (nper//2 + 1,)
+        Frequencies, Hz.
+    suu, syy : ndarray
+        One-sided auto-spectra (V²/Hz, sensor V²/Hz).
+    suy : ndarray, complex
+        One-sided cross-spectrum conj(U)·Y.
+    averages : int
+        Segments averaged.
+    averages_effective : float
+        What they are worth as independent averages.
+    """
+    starts = segment_starts(u.size, nper)
+    window = signal.get_window("hann", nper)
+    scale = 2.0 * dt_s / np.sum(window**2)
+    idx = starts[:, None] + np.arange(nper)[None, :]
+    su = signal.detrend(u[idx], axis=1, type=detrend) * window
+    sy = signal.detrend(y[idx], axis=1, type=detrend) * window
+    fu, fy = np.fft.rfft(su, axis=1), np.fft.rfft(sy, axis=1)
+    suu = np.mean(np.abs(fu) ** 2, axis=0) * scale
+    syy = np.mean(np.abs(fy) ** 2, axis=0) * scale
+    suy = np.mean(np.conj(fu) * fy, axis=0) * scale
+    f = np.fft.rfftfreq(nper, dt_s)
+    return f, suu, syy, suy, int(starts.size), effective_averages(starts, window)

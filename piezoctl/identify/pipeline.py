@@ -2,21 +2,24 @@
 
 :func:`identify_recording` runs :func:`~piezoctl.identify.frf.estimate_frf`
 and :func:`~piezoctl.identify.fit.fit_model` with the settings of an
-``identification:`` config section and adds MATLAB's time-domain fit
-percentage: the fitted model, sampled exactly (ZOH, with its delay), is run
-on the recorded input from the equilibrium of its first sample,
+``identification:`` config section, refines the model on the recorded input
+in the time domain (:func:`~piezoctl.identify.refine.refine_time_domain`,
+which removes the Welch windows' bias at a lightly damped peak and gives the
+standard errors), and adds MATLAB's time-domain fit percentage: the fitted
+model, sampled exactly (ZOH, with its delay), is run on the recorded input
+from the equilibrium of its first sample,
 
-    ŷ = G_zoh[u − ū] + c,    fit = 100 (1 − ‖y − ŷ‖ / ‖y − ȳ‖) %,
+    ŷ = G_zoh[u − ū] + c0 + c1 (t − t̄),    fit = 100 (1 − ‖y − ŷ‖ / ‖y − ȳ‖) %,
 
-where the constant ``c = mean(y − G_zoh[u − ū])`` is the output at the
-operating point: the small-signal model describes deviations from it, and
-the operating point itself (a large-signal gain, hysteresis memory, a drift
+where ``c0 + c1 t`` (least squares) is the output at the operating point and
+its slow drift: the small-signal model describes deviations from it, and the
+operating point itself (a large-signal gain, hysteresis memory, a drift
 offset) is not part of G.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -24,6 +27,7 @@ from piezoctl.config.schema import IdentificationConfig, ModelParams
 from piezoctl.identify.fit import FitResult, fit_model
 from piezoctl.identify.frf import FrequencyResponse, Recording, estimate_frf
 from piezoctl.identify.model import fit_percent
+from piezoctl.identify.refine import output_error, refine_time_domain
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,11 @@ class Identification:
     fit_percent : float
         Time-domain NRMSE fit, %.
     settings : IdentificationConfig
+    refined : bool
+        Whether the time-domain refinement was kept (its standard errors
+        then are the time domain's).
+    warnings : tuple of str
+        One-line notes for the user (e.g. a band the input does not excite).
     """
 
     recording: Recording
@@ -50,6 +59,8 @@ class Identification:
     y_hat: np.ndarray
     fit_percent: float
     settings: IdentificationConfig
+    refined: bool = False
+    warnings: tuple[str, ...] = ()
 
     @property
     def is_eq4(self) -> bool:
@@ -141,8 +152,14 @@ def identify_recording(rec: Recording, settings: IdentificationConfig | None = N
     frf = estimate_frf(rec, (lo, hi), segment_s=s.segment_s)
     fit = fit_model(frf, order=s.order, zeros=s.zeros, delay_s=s.delay_s, fit_delay=s.fit_delay,
                     min_coherence=s.min_coherence, min_coverage=s.min_coverage)
-    u0 = float(np.mean(rec.u))
-    y_dev = fit.model.simulate(rec.u - u0, rec.dt_s, x0_input=float(rec.u[0]) - u0)
-    y_hat = y_dev + float(np.mean(rec.y - y_dev))
+    fit, refined = refine_time_domain(rec, fit, fit_delay=s.fit_delay)
+    if refined:
+        h = frf.h[fit.used]
+        hz = fit.model.zoh_response(frf.freq_hz[fit.used], rec.dt_s)
+        fit = replace(fit, frf_fit_percent=float(100.0 * (1.0 - np.linalg.norm(hz - h)
+                                                               / np.linalg.norm(h - h.mean()))))
+    y_hat, _ = output_error(fit.model, rec)
+    warnings = tuple(w for w in (frf.band_warning(),) if w)
     return Identification(recording=rec, frf=frf, fit=fit, y_hat=y_hat,
-                          fit_percent=fit_percent(rec.y, y_hat), settings=s)
+                          fit_percent=fit_percent(rec.y, y_hat), settings=s, refined=refined,
+                          warnings=warnings)
