@@ -39,7 +39,8 @@ def identify(
     zeros: Annotated[int | None, typer.Option(
         "--zeros", callback=bounded("zeros", "zeros", 0, 11), help="Number of zeros (< order).")] = None,
     delay: Annotated[str | None, typer.Option(
-        "--delay", callback=_delay, help="Input delay in s (fixed), or 'fit' to estimate it. Default: the config's.")] = None,
+        "--delay", callback=_delay,
+        help="Input delay in s (fixed), or 'fit' to estimate it. Default: the config's.")] = None,
     band: Annotated[tuple[float, float] | None, typer.Option(
         "--band", help="Sweep and fit band LO HI, Hz. Default: the config's (1 2000).")] = None,
     duration: Annotated[float | None, typer.Option(

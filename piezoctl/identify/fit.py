@@ -122,7 +122,7 @@ def linear_start(frf: FrequencyResponse, used: np.ndarray, n: int, m: int, w0: f
     w = coherence_weights(frf.coherence[used])
     nn, dn = _linear_fit(s, h, w, n, m, None)
     done = 0
-    for done in range(1, iterations + 1):
+    for done in range(1, iterations + 1):  # noqa: B007  (reported after the loop)
         nn_new, dn_new = _linear_fit(s, h, w, n, m, np.polyval(dn, s))
         step = np.max(np.abs(dn_new - dn) / np.maximum(np.abs(dn_new), 1e-12))
         nn, dn = nn_new, dn_new
