@@ -334,3 +334,46 @@ def test_unreadable_data_files_are_one_line(tmp_path, name, make, needle):
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.output
     assert "Traceback" not in r.output and not (tmp_path / "run").exists()
+
+
+# -- identify → calibrate --model → simulate, as one route (issue 14 item 8) ----------------------
+
+def test_calibrate_model_merges_the_large_signal_b(tmp_path):
+    from piezoctl.io.hysteresis_file import load_hysteresis
+
+    r = invoke("identify", "--duration", 10, "--band", 2, 2000, "--out", tmp_path / "id")
+    assert r.exit_code == 0, r.output
+    ident = load_config_text_model(tmp_path / "id" / "model.yaml")
+    r = invoke("calibrate", "--model", tmp_path / "id" / "model.yaml", "--out", tmp_path / "cal")
+    assert r.exit_code == 0, r.output
+    assert "small-signal gain" in r.output and "b = " in r.output and "a2·|Aout/Ain|" in r.output
+    cfg = tmp_path / "merged.yaml"
+    cfg.write_text("model: cal/model.yaml\n")
+    merged = load_config(cfg).model
+    # a1 and a2 are identify's; b is a2 times the loop gain stored in the calibration's file.
+    h = load_hysteresis(tmp_path / "cal" / "hysteresis.h5")
+    assert (merged.a1, merged.a2) == pytest.approx((ident.a1, ident.a2), rel=1e-8)
+    assert merged.b == pytest.approx(merged.a2 * h.a_out_v / h.a_in_v, rel=1e-8)
+    # Independent truth: the stage's large-signal gain is b/a2 of its configured plant (the
+    # hysteresis is designed with unit large-signal gain), and its small-signal one w0 times it.
+    stage = Config().stage.model
+    assert merged.b == pytest.approx(stage.b * merged.a2 / stage.a2, rel=2e-3)
+    assert ident.b == pytest.approx(0.7577 * stage.b, rel=5e-3)
+    text = (tmp_path / "cal" / "model.yaml").read_text()
+    assert "(piezoctl identify)" in text and "from the calibration in" in text
+    # The merged model tracks better than identify's own (small-signal) model.
+    raw = tmp_path / "raw.yaml"
+    raw.write_text("model: id/model.yaml\n")
+    mae = {}
+    for name in ("merged", "raw"):
+        r = invoke("simulate", tmp_path / f"{name}.yaml", "-c", "proposed", "-w", 30, "-d", 2,
+                   "--out", tmp_path / f"sim-{name}", "--no-report")
+        assert r.exit_code == 0, r.output
+        mae[name] = float(r.output.split("MAE = ")[1].split(" ")[0])
+    assert mae["merged"] < 0.5 * mae["raw"]
+
+
+def load_config_text_model(path):
+    from piezoctl.experiment.merge_model import read_model_file
+
+    return read_model_file(path)

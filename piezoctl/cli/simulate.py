@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -18,24 +19,38 @@ def calibrate(
     device: Annotated[str, typer.Option(
         "--device", help="sim (default), mock or comedi:/dev/comedi0.")] = "sim",
     out: OutOpt = None,
+    model: Annotated[Path | None, typer.Option(
+        "--model", exists=True, dir_okay=False,
+        help="model.yaml from `identify`: calibrate with its a1, a2 and write a merged model.yaml "
+             "whose b = a2·|Aout/Ain| is the calibration's large-signal gain.")] = None,
 ) -> None:
     """Calibrate the static hysteresis (eq 5-7) with a 1 rad/s open-loop loop; writes hysteresis.h5."""
     from piezoctl.experiment.calibrate import calibrate as run_calibration
     from piezoctl.io.hysteresis_file import save_hysteresis
     from piezoctl.io.rundir import default_run_dir, staged_run_dir
 
+    merged = None
     try:
         cfg, text = load(config)
-        if device == "sim":
-            result = run_calibration(cfg)
-        else:
+        dev = None
+        if device != "sim":
             from piezoctl.devices import open_device
 
-            result = run_calibration(cfg, open_device(device, cfg))
+            dev = open_device(device, cfg)
+        if model is not None:
+            from piezoctl.experiment.merge_model import merge_model, merged_model_yaml
+
+            merged = merge_model(cfg, model, dev)
+            result = merged.calibration
+            cfg = replace(cfg, model=merged.merged)
+        else:
+            result = run_calibration(cfg, dev)
         folder = out or default_run_dir(cfg.source, "calibrate")
         with staged_run_dir(folder) as tmp:
             (tmp / "config.yaml").write_text(text)
             save_hysteresis(tmp / "hysteresis.h5", result.hysteresis, result.u_loop_v, result.y_loop_v)
+            if merged is not None:
+                (tmp / "model.yaml").write_text(merged_model_yaml(merged, str(folder / "hysteresis.h5")))
     except PiezoctlError as exc:
         fail(exc)
     h = result.hysteresis
@@ -45,6 +60,14 @@ def calibrate(
                f"input {result.u_lo_v:.3f}..{result.u_lo_v + result.u_span_v:.3f} V "
                f"({result.iterations} iterations; {result.periods_averaged} steady periods averaged)")
     typer.echo(f"model (8) vs stage loop: max error {result.model_error_um:.3f} µm")
+    if merged is not None:
+        i, m = merged.identified, merged.merged
+        typer.echo(f"merged model: a1 = {m.a1:.6g} 1/s and a2 = {m.a2:.6g} 1/s^2 kept from {i.source}; "
+                   f"b = {i.b:.6g} -> {m.b:.6g} V/s^2 per V ({merged.b_ratio:.4g} x) = a2·|Aout/Ain|")
+        typer.echo(f"  why: identify's b is the small-signal gain of its sweep; eq 7 needs the gain of the "
+                   f"loop the feedforward cancels. Model (8) misses that loop by {merged.error_identified_um:.3f} "
+                   f"µm with identify's b and {merged.error_merged_um:.3f} µm with the merged one")
+        typer.echo(f"wrote {folder / 'model.yaml'} (use it with  model: {folder / 'model.yaml'})")
     typer.echo(f"wrote {folder / 'hysteresis.h5'}")
 
 
