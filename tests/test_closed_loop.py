@@ -161,3 +161,31 @@ def test_unknown_controller_refused(paper_cfg):
     cfg = dataclasses.replace(paper_cfg, gains={"emk": paper_cfg.gains["emk"]})
     with pytest.raises(ConfigError, match="no gain set"):
         run_tracking(cfg, "proposed", 10.0, None)
+
+
+def test_section5_config_is_the_papers_simulation():
+    # configs/paper-section5.yaml: eq 60's mismatch, no noise, converters, hysteresis or feedforward.
+    from conftest import ROOT
+
+    from piezoctl.config import load_config
+    from piezoctl.experiment.calibrate import load_or_calibrate
+
+    cfg = load_config(ROOT / "configs" / "paper-section5.yaml")
+    assert (cfg.stage.model.a1, cfg.model.a1) == (1650.0, 650.0)
+    assert cfg.stage.noise_v == 0 and cfg.stage.adc_bits == cfg.stage.dac_bits == 0
+    assert cfg.stage.hysteresis.loop_width_frac == 0 and cfg.calibration.feedforward == "off"
+    table, origin = load_or_calibrate(cfg)
+    assert table is None and origin == "off"
+    maes = {}
+    for c in ("emk", "observer", "proposed"):
+        for w in (10.0, 30.0):
+            r = run_tracking(cfg, c, w, table)
+            np.testing.assert_array_equal(r.traces["x"], r.traces["x_true"])  # an ideal sensor
+            np.testing.assert_array_equal(r.traces["u2"], 0.0)  # no feedforward
+            maes[c, w] = r.metrics.mae_um
+    for w in (10.0, 30.0):
+        assert maes["proposed", w] < maes["observer", w] < maes["emk", w]
+    assert maes["observer", 10.0] / maes["proposed", 10.0] < maes["observer", 30.0] / maes["proposed", 30.0]
+    # Without the a1 mismatch the error all but vanishes: the mismatch sets the level.
+    exact = dataclasses.replace(cfg, model=cfg.stage.model)
+    assert run_tracking(exact, "observer", 30.0, None).metrics.mae_um < 0.1 * maes["observer", 30.0]
