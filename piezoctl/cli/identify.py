@@ -64,7 +64,7 @@ def identify(
     try:
         cfg, _ = load(config)
         s = cfg.identification
-        changes = {}
+        changes: dict[str, object] = {}
         if order is not None:
             changes["order"] = order
         if zeros is not None:

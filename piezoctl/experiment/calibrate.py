@@ -232,17 +232,19 @@ def validate(cfg: Config, result: CalibrationResult) -> float:
 
 def calibration_key(cfg: Config) -> str:
     """Hash of everything a calibration depends on (16 hex digits)."""
+    calibration = asdict(cfg.calibration)
+    calibration.pop("feedforward", None)  # what uses the table, not what makes it
+    stage = asdict(cfg.stage)
+    stage["model"].pop("source", None)
     relevant = {
         "dt_s": cfg.dt_s,
         "model": [cfg.model.a1, cfg.model.a2, cfg.model.b],
         "reference": [cfg.reference.shape, cfg.reference.offset_um, cfg.reference.trip_um,
                       cfg.reference.smoothing_frac if cfg.reference.shape == "triangle" else None,
                       _file_digest(cfg.reference.file) if cfg.reference.shape == "file" else None],
-        "stage": asdict(cfg.stage),
-        "calibration": asdict(cfg.calibration),
+        "stage": stage,
+        "calibration": calibration,
     }
-    relevant["calibration"].pop("feedforward", None)  # what uses the table, not what makes it
-    relevant["stage"]["model"].pop("source", None)
     text = json.dumps(relevant, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
