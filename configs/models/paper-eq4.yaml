@@ -1,4 +1,5 @@
-# Nominal model of eq 4: x'' + a1 x' + a2 x = b u, with x in sensor volts
+# The identified model of eq 4 (also eq 60's simulation plant, the virtual stage's default;
+# the hardware config's nominal model): x'' + a1 x' + a2 x = b u, with x in sensor volts
 # (1 V = 10 µm) and u the amplifier input in V.  Same format as the model.yaml
 # that `piezoctl identify` writes (which adds a1_se, a2_se, b_se, fit_percent, ...).
 # Refer to it from a config with:   model: models/paper-eq4.yaml
