@@ -189,3 +189,19 @@ def test_section5_config_is_the_papers_simulation():
     # Without the a1 mismatch the error all but vanishes: the mismatch sets the level.
     exact = dataclasses.replace(cfg, model=cfg.stage.model)
     assert run_tracking(exact, "observer", 30.0, None).metrics.mae_um < 0.1 * maes["observer", 30.0]
+
+
+def test_the_mismatch_configs_are_paper_yaml_with_a1_swapped():
+    from conftest import PAPER, ROOT
+
+    from piezoctl.config import load_config
+
+    paper = load_config(PAPER)
+    assert (paper.stage.model.a1, paper.model.a1) == (1650.0, 650.0)  # eq 60
+    rev = load_config(ROOT / "configs" / "paper-reversed-mismatch.yaml")
+    assert (rev.stage.model.a1, rev.model.a1) == (650.0, 1650.0)
+    assert dataclasses.replace(rev.model, a1=650.0) == paper.model
+    assert dataclasses.replace(rev.stage, model=paper.stage.model) == paper.stage
+    assert rev.gains == paper.gains and rev.reference == paper.reference
+    hw = load_config(ROOT / "configs" / "hardware.yaml")
+    assert (hw.model.a1, hw.model.a2, hw.model.b) == (1650.0, 5.19e5, 5.53e5)  # the identified eq 4
