@@ -377,3 +377,22 @@ def load_config_text_model(path):
     from piezoctl.experiment.merge_model import read_model_file
 
     return read_model_file(path)
+
+
+def test_merged_route_reproduces_the_readmes_figures_on_the_reversed_stage(tmp_path):
+    # README: on paper-reversed-mismatch.yaml (stage a1 = 650) identify → calibrate --model →
+    # simulate gives 0.0367 / 0.0486 / 0.0590 µm at 10 / 30 / 50 rad/s (the route's figures
+    # from before piezoctl followed eq 60: 0.037 / 0.049 / 0.059).
+    from conftest import ROOT
+
+    from piezoctl.experiment.merge_model import merge_model
+    from piezoctl.sim.tracking import run_tracking
+
+    rev = load_config(ROOT / "configs" / "paper-reversed-mismatch.yaml")
+    r = invoke("identify", ROOT / "configs" / "paper-reversed-mismatch.yaml", "--out", tmp_path / "id")
+    assert r.exit_code == 0, r.output
+    merged = merge_model(rev, tmp_path / "id" / "model.yaml")
+    cfg = replace(rev, model=merged.merged)
+    for w, expected in ((10.0, 0.0367), (30.0, 0.0486), (50.0, 0.0590)):
+        mae = run_tracking(cfg, "proposed", w, merged.calibration.hysteresis).metrics.mae_um
+        assert mae == pytest.approx(expected, rel=0.05), w
