@@ -14,12 +14,15 @@ from piezoctl.reference import PeriodicReference
 from piezoctl.sim.tracking import run_closed_loop, run_tracking
 
 OMEGAS = (10.0, 30.0, 50.0)
-# MAE over the whole 5-s run with sensor noise, µm: what a prototype measured on this
-# virtual stage (EMK 2.9/3.7/4.7, observer 0.05/0.17/0.37, proposed 0.04/0.07/0.12).
+# MAE over the whole 5-s run with sensor noise, µm, on configs/paper.yaml (eq 60's mismatch:
+# stage a1 = 1650, nominal a1 = 650), as measured when the mismatch was put the paper's
+# way round (and calibration averaged 4 periods): EMK 3.126/3.319/3.695, observer
+# 0.0484/0.1752/0.3721, proposed 0.0381/0.0731/0.1194.  The band leaves room for numerical noise across platforms,
+# not for a change of model: the reversed reading gives EMK 4.47 and proposed 0.104 at 50 rad/s.
 EXPECTED = {
-    "emk": (2.9, 3.7, 4.7),
-    "observer": (0.05, 0.17, 0.37),
-    "proposed": (0.04, 0.07, 0.12),
+    "emk": (3.126, 3.319, 3.695),
+    "observer": (0.0484, 0.1752, 0.3721),
+    "proposed": (0.0381, 0.0731, 0.1194),
 }
 
 
@@ -34,9 +37,9 @@ def table(paper_cfg, paper_cal):
 
 @pytest.mark.parametrize("controller", list(EXPECTED))
 def test_mae_in_expected_range(table, controller):
-    for w, expected in zip(OMEGAS, EXPECTED[controller]):
+    for w, expected in zip(OMEGAS, EXPECTED[controller], strict=True):
         mae = table[controller, w].metrics.mae_um
-        assert expected / 1.35 < mae < expected * 1.35, (controller, w, mae)
+        assert mae == pytest.approx(expected, rel=0.05), (controller, w, mae)
 
 
 def test_paper_ordering_at_every_omega(table):
@@ -94,6 +97,28 @@ def test_mae_is_mean_abs_error(table):
     assert r.metrics.mae_um == pytest.approx(np.mean(np.abs(r.traces["x"] - r.traces["x_d"])), rel=1e-12)
 
 
+def test_true_position_is_recorded_and_differs_from_the_reading_by_the_noise(table, paper_cfg):
+    r = table["proposed", 10.0]
+    x, xt, xd = r.traces["x"], r.traces["x_true"], r.traces["x_d"]
+    assert r.metrics.mae_true_um == pytest.approx(np.mean(np.abs(xt - xd)), rel=1e-12)
+    # The reading is the true position plus 1 mV (10 nm) rms noise, quantised to 16 bits
+    # over 20 V (0.305 mV, 3.05 nm, a code): the difference has the noise's rms.
+    lsb_um = 20.0 / (2**16 - 1) * 10.0
+    noise_um = paper_cfg.stage.noise_v * 10.0
+    assert np.std(x - xt) == pytest.approx(np.sqrt(noise_um**2 + lsb_um**2 / 12), rel=0.02)
+    assert abs(np.mean(x - xt)) < 1e-3
+    # Noise inflates the MAE of the reading: at 10 rad/s the error is of the noise's size.
+    assert r.metrics.mae_true_um < r.metrics.mae_um
+
+
+def test_true_position_equals_reading_without_noise_or_quantisation(paper_cfg, paper_cal):
+    stage = dataclasses.replace(paper_cfg.stage, noise_v=0.0, adc_bits=0)
+    r = run_tracking(dataclasses.replace(paper_cfg, stage=stage), "observer", 30.0, paper_cal.hysteresis,
+                     duration_s=0.5)
+    np.testing.assert_array_equal(r.traces["x"], r.traces["x_true"])
+    assert r.metrics.mae_true_um == r.metrics.mae_um
+
+
 def test_literal_kp_runs_away(paper_cfg, paper_cal):
     lit = dataclasses.replace(paper_cfg.gains["proposed"], learning_law="literal")
     cfg = dataclasses.replace(paper_cfg, gains={**paper_cfg.gains, "proposed": lit})
@@ -136,3 +161,47 @@ def test_unknown_controller_refused(paper_cfg):
     cfg = dataclasses.replace(paper_cfg, gains={"emk": paper_cfg.gains["emk"]})
     with pytest.raises(ConfigError, match="no gain set"):
         run_tracking(cfg, "proposed", 10.0, None)
+
+
+def test_section5_config_is_the_papers_simulation():
+    # configs/paper-section5.yaml: eq 60's mismatch, no noise, converters, hysteresis or feedforward.
+    from conftest import ROOT
+
+    from piezoctl.config import load_config
+    from piezoctl.experiment.calibrate import load_or_calibrate
+
+    cfg = load_config(ROOT / "configs" / "paper-section5.yaml")
+    assert (cfg.stage.model.a1, cfg.model.a1) == (1650.0, 650.0)
+    assert cfg.stage.noise_v == 0 and cfg.stage.adc_bits == cfg.stage.dac_bits == 0
+    assert cfg.stage.hysteresis.loop_width_frac == 0 and cfg.calibration.feedforward == "off"
+    table, origin = load_or_calibrate(cfg)
+    assert table is None and origin == "off"
+    maes = {}
+    for c in ("emk", "observer", "proposed"):
+        for w in (10.0, 30.0):
+            r = run_tracking(cfg, c, w, table)
+            np.testing.assert_array_equal(r.traces["x"], r.traces["x_true"])  # an ideal sensor
+            np.testing.assert_array_equal(r.traces["u2"], 0.0)  # no feedforward
+            maes[c, w] = r.metrics.mae_um
+    for w in (10.0, 30.0):
+        assert maes["proposed", w] < maes["observer", w] < maes["emk", w]
+    assert maes["observer", 10.0] / maes["proposed", 10.0] < maes["observer", 30.0] / maes["proposed", 30.0]
+    # Without the a1 mismatch the error all but vanishes: the mismatch sets the level.
+    exact = dataclasses.replace(cfg, model=cfg.stage.model)
+    assert run_tracking(exact, "observer", 30.0, None).metrics.mae_um < 0.1 * maes["observer", 30.0]
+
+
+def test_the_mismatch_configs_are_paper_yaml_with_a1_swapped():
+    from conftest import PAPER, ROOT
+
+    from piezoctl.config import load_config
+
+    paper = load_config(PAPER)
+    assert (paper.stage.model.a1, paper.model.a1) == (1650.0, 650.0)  # eq 60
+    rev = load_config(ROOT / "configs" / "paper-reversed-mismatch.yaml")
+    assert (rev.stage.model.a1, rev.model.a1) == (650.0, 1650.0)
+    assert dataclasses.replace(rev.model, a1=650.0) == paper.model
+    assert dataclasses.replace(rev.stage, model=paper.stage.model) == paper.stage
+    assert rev.gains == paper.gains and rev.reference == paper.reference
+    hw = load_config(ROOT / "configs" / "hardware.yaml")
+    assert (hw.model.a1, hw.model.a2, hw.model.b) == (1650.0, 5.19e5, 5.53e5)  # the identified eq 4

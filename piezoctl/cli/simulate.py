@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
-from piezoctl.cli.check import warn_if_unstable
+from piezoctl.cli.check import warn_if_memory_grows, warn_if_unstable
 from piezoctl.errors import PiezoctlError
 
 
@@ -18,26 +19,40 @@ def calibrate(
     device: Annotated[str, typer.Option(
         "--device", help="sim (default), mock or comedi:/dev/comedi0.")] = "sim",
     out: OutOpt = None,
+    model: Annotated[Path | None, typer.Option(
+        "--model", exists=True, dir_okay=False,
+        help="model.yaml from `identify`: calibrate with its a1, a2 and write a merged model.yaml "
+             "whose b = a2·|Aout/Ain| is the calibration's large-signal gain.")] = None,
 ) -> None:
     """Calibrate the static hysteresis (eq 5-7) with a 1 rad/s open-loop loop; writes hysteresis.h5."""
     from piezoctl.experiment.calibrate import calibrate as run_calibration
     from piezoctl.io.hysteresis_file import save_hysteresis
     from piezoctl.io.rundir import check_new_dir, default_run_dir, staged_run_dir
 
+    merged = None
     try:
         if out is not None:
             check_new_dir(out)  # before calibrating: a bad --out costs nothing
         cfg, text = load(config)
-        if device == "sim":
-            result = run_calibration(cfg)
-        else:
+        dev = None
+        if device != "sim":
             from piezoctl.devices import open_device
 
-            result = run_calibration(cfg, open_device(device, cfg))
+            dev = open_device(device, cfg)
+        if model is not None:
+            from piezoctl.experiment.merge_model import merge_model, merged_model_yaml
+
+            merged = merge_model(cfg, model, dev)
+            result = merged.calibration
+            cfg = replace(cfg, model=merged.merged)
+        else:
+            result = run_calibration(cfg, dev)
         folder = out or default_run_dir(cfg.source, "calibrate")
         with staged_run_dir(folder) as tmp:
             (tmp / "config.yaml").write_text(text)
             save_hysteresis(tmp / "hysteresis.h5", result.hysteresis, result.u_loop_v, result.y_loop_v)
+            if merged is not None:
+                (tmp / "model.yaml").write_text(merged_model_yaml(merged, str(folder / "hysteresis.h5")))
     except PiezoctlError as exc:
         fail(exc)
     except KeyboardInterrupt:
@@ -48,8 +63,16 @@ def calibrate(
                f"|A_out/A_in| = {h.a_out_v / h.a_in_v:.4f} (b/a2 = {cfg.model.static_gain:.4f})")
     typer.echo(f"loop width = {100 * result.loop_width_frac:.1f} % of the output range; "
                f"input {result.u_lo_v:.3f}..{result.u_lo_v + result.u_span_v:.3f} V "
-               f"({result.iterations} iterations)")
+               f"({result.iterations} iterations; {result.periods_averaged} steady periods averaged)")
     typer.echo(f"model (8) vs stage loop: max error {result.model_error_um:.3f} µm")
+    if merged is not None:
+        i, m = merged.identified, merged.merged
+        typer.echo(f"merged model: a1 = {m.a1:.6g} 1/s and a2 = {m.a2:.6g} 1/s^2 kept from {i.source}; "
+                   f"b = {i.b:.6g} -> {m.b:.6g} V/s^2 per V ({merged.b_ratio:.4g} x) = a2·|Aout/Ain|")
+        typer.echo(f"  why: identify's b is the small-signal gain of its sweep; eq 7 needs the gain of the "
+                   f"loop the feedforward cancels. Model (8) misses that loop by {merged.error_identified_um:.3f} "
+                   f"µm with identify's b and {merged.error_merged_um:.3f} µm with the merged one")
+        typer.echo(f"wrote {folder / 'model.yaml'} (use it with  model: {folder / 'model.yaml'})")
     typer.echo(f"wrote {folder / 'hysteresis.h5'}")
 
 
@@ -81,6 +104,7 @@ def simulate(
         cfg, text = load(config)
         warn_if_unstable(cfg, controller.value)
         w = cfg.reference.omega_rad_s[0] if omega is None else omega
+        warn_if_memory_grows(cfg, controller.value, w)
         table, origin = load_or_calibrate(cfg, hysteresis)
         result = run_tracking(cfg, controller.value, w, table, duration)
         folder = target = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
@@ -97,6 +121,9 @@ def simulate(
     typer.echo(f"{controller.value} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
                f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "
                f"max |e| {m.max_abs_e_um:.3f} µm), u in {m.u_min_v:.2f}..{m.u_max_v:.2f} V")
+    if m.mae_true_um is not None:
+        typer.echo(f"  (MAE of the ADC reading; of the true, noise-free position: {m.mae_true_um:.4f} µm, "
+                   f"last period {m.mae_true_last_period_um:.4f} µm)")
     typer.echo(f"wrote {folder}")
     if report:
         write_report_or_warn(folder)

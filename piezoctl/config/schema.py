@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 CONTROLLERS = ("emk", "observer", "proposed", "pid")
 LEARNING_LAWS = ("continuous", "literal")
 REFERENCE_SHAPES = ("sine", "triangle", "file")
+FEEDFORWARD_MODES = ("calibrated", "off")
 
 
 @dataclass(frozen=True)
@@ -191,7 +192,8 @@ class StageConfig:
     Attributes
     ----------
     model : ModelParams
-        True plant; differs from the nominal model in a1 (Section 5).
+        True plant: eq 60's a1 = 1650 (eq 4's identified model); the
+        controllers' nominal model has the "error parameter" a1 = 650.
     drift : DriftConfig
         Thermal drift acting on x'' (sensor V/s^2).
     hysteresis : HysteresisConfig
@@ -210,7 +212,7 @@ class StageConfig:
         Stage travel, µm; references outside it are refused.
     """
 
-    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
+    model: ModelParams = field(default_factory=ModelParams)
     drift: DriftConfig = field(default_factory=DriftConfig)
     hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
     noise_v: float = 1.0e-3
@@ -232,7 +234,8 @@ class CalibrationConfig:
     omega_rad_s : float
         Angular velocity of the open-loop sinusoid, rad/s (the paper: 1).
     periods : int
-        Periods run; the first is discarded (virgin curve), the rest averaged.
+        Periods run; the first is discarded (virgin curve), every other one
+        is averaged phase by phase (default 5: four averaged).
     include_drift : bool
         Whether the stage's drift acts during calibration.  Off by default:
         the paper's d(t) is the drift step of the tracking session, and a
@@ -240,12 +243,19 @@ class CalibrationConfig:
         feedforward would silently cancel it.
     tolerance_um : float
         How closely the output must span the reference's trip, µm.
+    feedforward : str
+        The static-hysteresis feedforward (eq 20) the controllers use:
+        ``calibrated`` (default: calibrate, cached), ``off`` (none: the
+        paper's Section 5 case where h is cancelled exactly needs no table
+        when the stage has no hysteresis), or the absolute path of a
+        ``hysteresis.h5`` (written relative to the config, resolved on reading).
     """
 
     omega_rad_s: float = 1.0
-    periods: int = 2
+    periods: int = 5
     include_drift: bool = False
     tolerance_um: float = 0.05
+    feedforward: str = "calibrated"
 
 
 @dataclass(frozen=True)
@@ -257,7 +267,8 @@ class Config:
     dt_s : float
         Sampling period ΔT, s.
     model : ModelParams
-        Nominal model the controllers use (eq 4).
+        Nominal model the controllers use: eq 4 with Section 5's error
+        parameter a1 = 650 (eq 60) by default.
     gains : dict of str to GainSet
         Gain sets keyed by controller name.
     reference, stage, calibration, device, identification, compare
@@ -269,7 +280,7 @@ class Config:
     """
 
     dt_s: float = 1.0e-4
-    model: ModelParams = field(default_factory=ModelParams)
+    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
     gains: dict[str, GainSet] = field(default_factory=dict)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     stage: StageConfig = field(default_factory=StageConfig)
