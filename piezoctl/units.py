@@ -14,6 +14,8 @@ import numpy as np
 
 #: Sensor scale of the P-517.3CD with the E-505 sensor module, µm per volt.
 UM_PER_V: float = 10.0
+#: Input range of the PI E-505 amplifier, V: the default envelope of every output to it.
+AMPLIFIER_INPUT_V: tuple[float, float] = (-2.0, 12.0)
 
 
 def um_to_v(x_um):

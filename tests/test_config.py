@@ -149,7 +149,7 @@ ERROR_CASES = {
             kq: 19
         """, 7, "gains.proposed.kp", "-3.0", "must be >= 0; allowed: 0 <= kp"),
     "above bound": ("model: {a1: 1, a2: 2, b: 3}\ndt_s: 0.5\n", 2, "dt_s", "0.5",
-                    "0 < dt_s <= 0.01"),
+                    "1e-06 <= dt_s <= 0.01"),
     "open bound": ("stage:\n  hysteresis:\n    loop_width_frac: 0.5\n", 3,
                    "stage.hysteresis.loop_width_frac", "0.5", "0 <= loop_width_frac < 0.5"),
     "quoted number": ("reference:\n  shape: sine\n  trip_um: '5e3'\n", 3, "reference.trip_um",
@@ -159,7 +159,7 @@ ERROR_CASES = {
     "boolean number": ("stage:\n  noise_v: true\n", 2, "stage.noise_v", "true",
                        "0 <= noise_v"),
     "nan": ("stage:\n  seed: 1\n  drift:\n    amplitude: .nan\n", 4, "stage.drift.amplitude",
-            "nan", "must be finite; allowed: amplitude any finite number"),
+            "nan", "must be finite; allowed: -1e+09 <= amplitude"),
     "inf": ("reference:\n  duration_s: .inf\n", 2, "reference.duration_s", "inf",
             "must be finite"),
     "minus inf": ("reference:\n  offset_um: -.inf\n", 2, "reference.offset_um", "-inf",
@@ -357,7 +357,7 @@ def test_errors_in_referred_file_name_that_file(tmp_path):
     assert in_g[0].startswith(f"{g}:5: gains.proposed.kp = -1.0 must be >= 0")
     assert in_g[1].startswith(f"{g}:7: gains.proposed.rhoo: unknown key; did you mean rho?")
     assert in_m[0].startswith(f"{m}:1: model.b: missing required key")
-    assert in_m[1].startswith(f"{m}:2: model.a2 = 0.0 must be > 0; allowed: 0 < a2")
+    assert in_m[1].startswith(f"{m}:2: model.a2 = 0.0 must be >= 1; allowed: 1 <= a2")
 
 
 def test_referred_file_controller_must_match(tmp_path):

@@ -2,32 +2,31 @@
 
 :func:`config_to_dict` gives plain data with the YAML key names (``lambda``,
 not ``lam``), tuples as lists and referred files resolved inline, without the
-provenance fields ``source`` and ``text``; :func:`dump_config` writes it as
-YAML text that :func:`~piezoctl.config.load_config_text` reads back to an
-equal config (apart from provenance).
+provenance fields ``source`` and ``text``; the keys are those the schema
+declares for a file (:mod:`piezoctl.config.inputs`), so the dump follows
+the declarations.  :func:`dump_config` writes it as YAML text that
+:func:`~piezoctl.config.load_config_text` reads back to an equal config
+(apart from provenance).
 """
 
 from __future__ import annotations
 
-from dataclasses import fields, is_dataclass
+from dataclasses import is_dataclass
+from typing import Any
 
 import yaml
 
-from piezoctl.config.loader import GAIN_KEYS
+from piezoctl.config import inputs
 from piezoctl.config.schema import Config, GainSet
 
-#: Dataclass field names whose YAML key differs.
-_YAML_NAME = {"lam": "lambda"}
-_PROVENANCE = ("source", "text")
 
-
-def _plain(value):
-    """Dataclasses to dicts, tuples to lists, recursively."""
+def _plain(value: Any) -> Any:
+    """Dataclasses to dicts (file keys only), tuples to lists, recursively."""
     if isinstance(value, GainSet):
         return gain_set_to_dict(value)
-    if is_dataclass(value):
-        return {_YAML_NAME.get(f.name, f.name): _plain(getattr(value, f.name))
-                for f in fields(value) if f.name not in _PROVENANCE}
+    if is_dataclass(value) and not isinstance(value, type):
+        cls = type(value)
+        return {inputs.yaml_name(cls, f.name): _plain(getattr(value, f.name)) for f in inputs.file_fields(cls)}
     if isinstance(value, dict):
         return {key: _plain(item) for key, item in value.items()}
     if isinstance(value, (tuple, list)):
@@ -37,8 +36,9 @@ def _plain(value):
 
 def gain_set_to_dict(gains: GainSet) -> dict:
     """The keys a gain set of its controller may have (the controller is its key), YAML names."""
-    allowed = GAIN_KEYS.get(gains.controller, GAIN_KEYS["proposed"])
-    plain = {_YAML_NAME.get(f.name, f.name): getattr(gains, f.name) for f in fields(gains)}
+    controller = gains.controller if gains.controller in ("emk", "observer", "proposed", "pid") else "proposed"
+    allowed = inputs.gain_keys(controller)[0]
+    plain = {inputs.yaml_name(GainSet, f.name): getattr(gains, f.name) for f in inputs.file_fields(GainSet)}
     return {key: plain[key] for key in allowed}
 
 
@@ -59,6 +59,13 @@ def config_to_dict(cfg: Config) -> dict:
     return _plain(cfg)
 
 
+class _NoAliasDumper(yaml.SafeDumper):
+    """Writes every value in full: no ``&id001`` anchors for values that happen to be shared."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
 def dump_config(cfg: Config) -> str:
     """YAML text of a config, readable by :func:`~piezoctl.config.load_config_text`.
 
@@ -72,5 +79,5 @@ def dump_config(cfg: Config) -> str:
     str
         Block-style YAML with flow-style leaves (``travel_um: [0.0, 100.0]``).
     """
-    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False, default_flow_style=None,
-                          allow_unicode=True, width=100)
+    return yaml.dump(config_to_dict(cfg), Dumper=_NoAliasDumper, sort_keys=False, default_flow_style=None,
+                     allow_unicode=True, width=100)

@@ -1,106 +1,74 @@
 """Load and validate a piezoctl YAML configuration.
 
-:func:`load_config` turns a YAML file into a :class:`~piezoctl.config.schema.Config`,
-checking every field against the rules of the schema and collecting *all*
-problems into one :class:`~piezoctl.errors.ConfigError` (one line per
-problem, each naming file, line, field path, value and what is allowed).
+:func:`load_config` turns a YAML file into a :class:`~piezoctl.config.schema.Config`:
+the text is composed within limits (:mod:`piezoctl.config.yamlio`), turned into
+plain data with the line of every value, referred files are read into it,
+pydantic validates it against the declarations of :mod:`piezoctl.config.schema`,
+and the checks that span fields run.  *All* problems are collected into one
+:class:`~piezoctl.errors.ConfigError`, one line per problem, each naming file,
+line, field path, value and what is allowed.
 
 A gain set under ``gains:``, the nominal ``model:`` and ``stage.model:`` may
 each be given inline as a mapping or as a string: the path, relative to the
 config file's directory, of a YAML file holding that mapping.  Such a file is
-validated the same way and its problems name that file.
+validated the same way and its problems name that file.  The contents of a
+referred file that is not such a mapping are never shown, and a file outside
+the config's folder must be a valid one (keys it declares) or is refused
+whole, naming only its path.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
-import yaml
-
-from piezoctl.config.reader import (
-    ANY,
-    NO_VALUE,
-    NON_NEGATIVE,
-    POSITIVE,
-    Interval,
-    OffOrRange,
-    Reader,
-    Section,
-)
-from piezoctl.config.schema import (
-    CONTROLLERS,
-    LEARNING_LAWS,
-    REFERENCE_SHAPES,
-    CalibrationConfig,
-    Config,
-    DriftConfig,
-    GainSet,
-    HysteresisConfig,
-    ModelParams,
-    ReferenceConfig,
-    StageConfig,
-)
-from piezoctl.config.sections import (  # noqa: F401  (the key lists are part of this module's API)
-    COMPARE_KEYS,
-    DEVICE_KEYS,
-    IDENTIFICATION_KEYS,
-    _compare,
-    _device,
-    _identification,
-)
-from piezoctl.config.yamlio import compose, line_of, read_text
+from piezoctl.config import inputs
+from piezoctl.config.budget import budget_problems
+from piezoctl.config.reader import Problems, problems_of
+from piezoctl.config.schema import CONTROLLERS, Config, GainSet, ModelParams
+from piezoctl.config.yamlio import Found, Lines, compose, dotted, read_text, to_data
 from piezoctl.errors import ConfigError
 
-#: Keys of each mapping, in the order :func:`~piezoctl.config.dump_config` writes them.
-TOP_KEYS = ("dt_s", "model", "gains", "reference", "stage", "calibration", "device", "identification",
-            "compare")
-MODEL_KEYS = ("a1", "a2", "b")
-#: Keys a model file (e.g. ``model.yaml`` from ``piezoctl identify``) may carry besides
-#: MODEL_KEYS: provenance and uncertainty, read and checked but not used by the controllers.
-MODEL_FILE_KEYS = ("a1_se", "a2_se", "b_se", "delay_s", "delay_se_s", "order", "zeros", "num",
-                   "den", "num_se", "den_se", "fit_percent", "frf_fit_percent", "worst_coherence",
-                   "band_hz", "dt_s", "data", "device", "identified_utc", "piezoctl_version")
-GAIN_KEYS = {
-    "emk": ("lambda", "alpha"),
-    "observer": ("lambda", "alpha", "k1"),
-    "proposed": ("lambda", "alpha", "k1", "kp", "kq", "rho", "learning_law", "q_filter_hz"),
-    "pid": ("kp", "ki", "kd", "tau_c_s", "d_filter_ratio", "notch_hz", "notch_q"),
-}
-GAIN_REQUIRED = {
-    "emk": ("lambda", "alpha"),
-    "observer": ("lambda", "alpha", "k1"),
-    "proposed": ("lambda", "alpha", "k1", "kp", "kq"),
-    "pid": (),
-}
-REFERENCE_KEYS = ("shape", "trip_um", "offset_um", "omega_rad_s", "duration_s", "smoothing_frac", "file")
-DRIFT_KEYS = ("offset", "amplitude", "omega_rad_s")
-HYSTERESIS_KEYS = ("operators", "loop_width_frac", "max_threshold_frac", "design_trip_um")
-STAGE_KEYS = ("model", "drift", "hysteresis", "noise_v", "seed", "adc_bits", "adc_range_v",
-              "dac_bits", "dac_range_v", "amplifier_input_v", "travel_um")
-CALIBRATION_KEYS = ("omega_rad_s", "periods", "include_drift", "tolerance_um")
-
-_DT = Interval(lo=0, hi=0.01, lo_open=True)
-_SMOOTHING = Interval(lo=0, hi=1, lo_open=True)
-_BITS = OffOrRange(8, 24)
 _REFERRED = "a mapping, or a path (relative to the config file) of a YAML file holding one"
+#: Feedforward choices that are not a file.
+FEEDFORWARD_CHOICES = ("calibrated", "off")
+
+
+def _keys(cls: type) -> tuple[str, ...]:
+    return tuple(inputs.yaml_name(cls, f.name) for f in inputs.file_fields(cls))
+
+
+def _section_keys() -> dict[str, tuple[str, ...]]:
+    from piezoctl.config import schema as s
+
+    return {"TOP_KEYS": _keys(s.Config), "MODEL_KEYS": _keys(s.ModelParams),
+            "REFERENCE_KEYS": _keys(s.ReferenceConfig), "DRIFT_KEYS": _keys(s.DriftConfig),
+            "HYSTERESIS_KEYS": _keys(s.HysteresisConfig), "STAGE_KEYS": _keys(s.StageConfig),
+            "CALIBRATION_KEYS": _keys(s.CalibrationConfig), "DEVICE_KEYS": _keys(s.DeviceConfig),
+            "IDENTIFICATION_KEYS": _keys(s.IdentificationConfig), "COMPARE_KEYS": _keys(s.CompareConfig),
+            "MODEL_FILE_KEYS": _keys(s.ModelFileInfo)}
+
+
+def __getattr__(name: str) -> Any:
+    """The key lists (``TOP_KEYS``, ``GAIN_KEYS``, ...), derived from the schema on first use."""
+    if name == "GAIN_KEYS":
+        return {c: inputs.gain_keys(c)[0] for c in CONTROLLERS}
+    if name == "GAIN_REQUIRED":
+        return {c: inputs.gain_keys(c)[1] for c in CONTROLLERS}
+    keys = _section_keys()
+    if name in keys:
+        return keys[name]
+    raise AttributeError(name)
 
 
 def default_gains() -> dict[str, GainSet]:
-    """The three gain sets of Table 1, used when a config has no ``gains:``.
+    """The three gain sets of Table 1 (see :func:`piezoctl.config.schema.default_gains`)."""
+    from piezoctl.config.schema import default_gains as table1
 
-    Returns
-    -------
-    dict of str to GainSet
-        ``emk``, ``observer`` and ``proposed``.
-    """
-    return {
-        "emk": GainSet("emk", lam=90.0, alpha=4130.0),
-        "observer": GainSet("observer", lam=90.0, alpha=4130.0, k1=530.0),
-        "proposed": GainSet("proposed", lam=90.0, alpha=4130.0, k1=530.0,
-                            kp=6000.0, kq=19.0),
-    }
+    return table1()
 
 
 def gain_set(cfg: Config, controller: str) -> GainSet:
@@ -168,296 +136,264 @@ def load_config_text(text: str, source: str = "<string>",
     Raises
     ------
     ConfigError
-        With one line per problem found.
+        With one line per problem found, including a run that would allocate
+        more than :func:`piezoctl.config.budget.max_run_bytes`.
     """
+    from pydantic import ValidationError
+
     root = compose(text, source)
     if root is None:
-        raise ConfigError(f"{source}:1: file is empty; allowed: a mapping with keys "
-                          + ", ".join(TOP_KEYS))
-    reader = Reader(source)
-    config = _config(reader, root, Path(base_dir))
-    if reader.problems:
-        raise ConfigError(reader.problems.lines)
-    return replace(config, source=source, text=text)
+        raise ConfigError(f"{source}:1: file is empty; allowed: a mapping with keys " + ", ".join(_keys(Config)))
+    lines, found = Lines(), Problems(source)
+    raw: list[Found] = []
+    data = to_data(root, source, lines, raw)
+    found.extend(raw)
+    refs = Referrer(Path(base_dir), lines, found)
+    sources = refs.read_all(data)
+    _resolve_data_paths(data, Path(base_dir), lines, found)
+    cfg, failed = _validate(data, lines, found)
+    if cfg is not None:
+        found.extend(_cross_checks(cfg, lines, failed))
+        if not found:
+            found.extend(budget_problems(cfg, lines))
+    if found:
+        raise ConfigError(found.lines)
+    assert cfg is not None
+    return replace(_with_sources(cfg, sources), source=source, text=text)
 
 
-def _config(reader: Reader, root: yaml.Node, base_dir: Path) -> Config:
-    top = reader.mapping(root, "", TOP_KEYS)
-    if top is None:
-        raise ConfigError(reader.problems.lines)
-    default = Config()
-    # Problems are listed by file and line when raised, whatever the reading order.
-    dt_s = top.number("dt_s", default.dt_s, _DT)
-    model = _model(top, "model", base_dir, default.model)
-    gains = _gains(top, base_dir)
-    reference_section = top.section("reference", REFERENCE_KEYS)
-    reference = _reference(reference_section, base_dir)
-    stage_section = top.section("stage", STAGE_KEYS)
-    stage = _stage(stage_section, base_dir)
-    _check_span(reader, reference, stage, reference_section, stage_section, top)
-    calibration = _calibration(top.section("calibration", CALIBRATION_KEYS))
-    device = _device(top.section("device", DEVICE_KEYS))
-    identification = _identification(top.section("identification", IDENTIFICATION_KEYS))
-    compare = _compare(top.section("compare", COMPARE_KEYS))
-    return Config(dt_s=dt_s, model=model, gains=gains, reference=reference, stage=stage,
-                  calibration=calibration, device=device, identification=identification,
-                  compare=compare)
+def _validate(data: Any, lines: Lines, found: Problems) -> tuple[Config | None, set[tuple]]:
+    """Validate the data; after problems, again without the values that failed.
 
-
-def _mapping_or_file(section: Section, key: str, base_dir: Path, allowed: tuple[str, ...],
-                     required: tuple[str, ...], file_only: tuple[str, ...] = ()
-                     ) -> tuple[Section | None, str | None]:
-    """Read ``section[key]`` as an inline mapping or a referred file.
-
-    Returns the checked mapping (None after a problem) and the referred
-    file's path (None when inline).  ``file_only`` keys are allowed only in a
-    referred file.
+    Returns the config (None if even that fails) and the paths that failed, so that the
+    checks spanning several fields still run on the fields that are valid, and skip the others.
     """
-    node = section.nodes[key]
-    path = section.sub(key)
-    reader = section.reader
-    if isinstance(node, yaml.MappingNode):
-        return section.section(key, allowed, required), None
-    rel = reader.value(node, path)
-    if rel is NO_VALUE:
-        return None, None
-    if not isinstance(node, yaml.ScalarNode) or not isinstance(rel, str) or not rel:
-        reader.report(line_of(node), path, "expected a mapping or a file path", _REFERRED, rel)
-        return None, None
-    name = str(base_dir / rel)
-    if not Path(name).is_file():
-        reader.report(line_of(node), path, f"refers to a missing file {name}", _REFERRED, rel)
-        return None, name
-    try:
-        text = read_text(name)
-    except ConfigError as exc:
-        reader.report(line_of(node), path, f"cannot be read ({exc})", _REFERRED, rel)
-        return None, name
-    try:
-        root = compose(text, name)
-    except ConfigError as exc:
-        for line in exc.problems:
-            reader.problems.add(name, 0, line)
-        reader.failed.add(path)
-        return None, name
-    inner = reader.sibling(name)
-    if root is None:
-        inner.report(1, path, "file is empty", _REFERRED)
-        return None, name
-    return inner.mapping(root, path, allowed + file_only, required), name
+    from pydantic import ValidationError
+
+    failed: set[tuple] = set()
+    for attempt in range(3):
+        try:
+            return inputs.adapter().validate_python(data), failed
+        except ValidationError as exc:
+            if attempt == 0:
+                found.extend(problems_of(exc, lines, inputs.config_class(), data))
+            for error in exc.errors(include_url=False):
+                loc = tuple(p for p in error["loc"] if p != "[key]")
+                loc = loc if error["type"] not in ("missing", "missing_argument") else loc[:-1]
+                while loc and not isinstance(loc[-1], str):
+                    loc = loc[:-1]
+                failed.add(loc)
+                _drop(data, loc)
+    return None, failed
 
 
-def _model(section: Section, key: str, base_dir: Path, default: ModelParams) -> ModelParams:
-    if key not in section.nodes:
-        return default
-    inline = isinstance(section.nodes[key], yaml.MappingNode)
-    model, source = _mapping_or_file(section, key, base_dir, MODEL_KEYS,
-                                     MODEL_KEYS if inline else (), file_only=MODEL_FILE_KEYS)
-    if model is None:
-        return default
-    if source is not None and not _model_file(model):
-        return default
-    return ModelParams(
-        a1=model.number("a1", default.a1, NON_NEGATIVE),
-        a2=model.number("a2", default.a2, POSITIVE),
-        b=model.number("b", default.b, POSITIVE),
-        source=source,
-    )
+def _drop(data: Any, loc: tuple) -> None:
+    """Delete the value at ``loc`` (the whole data when ``loc`` is empty)."""
+    for part in loc[:-1]:
+        data = data.get(part) if isinstance(data, dict) else None
+    if isinstance(data, dict) and loc:
+        data.pop(loc[-1], None)
+    elif not loc and isinstance(data, dict):
+        data.clear()
 
 
-def _gains(top: Section, base_dir: Path) -> dict[str, GainSet]:
-    if "gains" not in top.nodes:
-        return default_gains()
-    section = top.section("gains", CONTROLLERS, unknown="unknown controller")
-    if section is None:
-        return {}
-    node = top.nodes["gains"]
-    if isinstance(node, yaml.MappingNode) and not node.value:
-        top.reader.report(line_of(node), "gains", "must list at least one gain set",
-                          ", ".join(CONTROLLERS), {})
-    return {name: _gain_set(section, name, base_dir) for name in section.nodes}
+class Referrer:
+    """Reads the gain-set and model files a config refers to into its data."""
+
+    def __init__(self, base_dir: Path, lines: Lines, found: Problems) -> None:
+        self.base_dir = base_dir
+        self.folder = base_dir.resolve()
+        self.lines = lines
+        self.found = found
+
+    def read_all(self, data: Any) -> dict[tuple, str]:
+        """Replace each path by the mapping it names; return path -> file for provenance."""
+        if not isinstance(data, dict):
+            return {}
+        sources: dict[tuple, str] = {}
+        sites: list[tuple[dict, tuple, str]] = [(data, ("model",), "model")]
+        if isinstance(data.get("stage"), dict):
+            sites.append((data["stage"], ("stage", "model"), "model"))
+        if isinstance(data.get("gains"), dict):
+            sites += [(data["gains"], ("gains", name), "gain set") for name in data["gains"]]
+        for holder, path, what in sites:
+            key = path[-1]
+            if isinstance(holder.get(key), str):
+                name = self.read(holder, path, what)
+                if name is not None:
+                    sources[path] = name
+        if data.get("gains") == {} and any(p[0] == "gains" for _, p, _ in sites):
+            del data["gains"]  # every entry had a problem, already reported
+        return sources
+
+    def _refuse(self, path: tuple, text: str) -> None:
+        source, line = self.lines.of_value(path)
+        self.found.report(source, line, path, text)
+
+    def read(self, holder: dict, path: tuple, what: str) -> str | None:
+        """Read the file ``holder[key]`` names into ``holder[key]`` (deleted after a problem)."""
+        key = path[-1]
+        rel = holder[key]
+        name = self._read(holder, path, what)
+        if name is None:
+            del holder[key]
+        return name
+
+    def _read(self, holder: dict, path: tuple, what: str) -> str | None:
+        key = path[-1]
+        rel = holder[key]
+        shown = f"{dotted(path)} = {rel!r}"
+        if not rel:
+            self._refuse(path, f"{shown} expected a mapping or a file path; allowed: {_REFERRED}")
+            return None
+        name = str(self.base_dir / rel)
+        try:
+            resolved = Path(name).resolve()
+            inside = resolved.is_relative_to(self.folder)
+            is_file = resolved.is_file()
+        except (OSError, RuntimeError):
+            inside, is_file = False, False
+        if not is_file:
+            self._refuse(path, f"{shown} refers to a missing file {name}; allowed: {_REFERRED}")
+            return None
+        where = "" if inside else ", outside the config's folder,"
+        not_one = f"{shown} refers to {name}{where} which is not a {what} file; allowed: {_REFERRED}"
+        try:
+            text = read_text(name)
+            root = compose(text, name)
+        except ConfigError as exc:
+            if not inside:
+                self._refuse(path, not_one)
+            else:
+                for line in exc.problems:  # syntax errors name their file and line, never content
+                    head, _, rest = line.partition(": ")
+                    file, _, number = head.rpartition(":")
+                    self.found.report(file or name, int(number) if number.isdigit() else 1, path, rest)
+            return None
+        if root is None:
+            self.found.report(name, 1, path, f"{dotted(path)}: file is empty; allowed: {_REFERRED}")
+            return None
+        inner = Lines()
+        raw: list[Found] = []
+        value = to_data(root, name, inner, raw, prefix=path)
+        if not isinstance(value, dict):
+            self._refuse(path, f"{shown} refers to {name}{where} which is not a YAML mapping; allowed: {_REFERRED}")
+            return None
+        if not inside and (raw or not self._known_keys(value, path, what)):
+            self._refuse(path, not_one)
+            return None
+        self.found.extend(raw)
+        self.lines.value.update(inner.value)
+        self.lines.key.update(inner.key)
+        self.lines.key[path] = (name, root.start_mark.line + 1)
+        self.lines.value[path] = (name, root.start_mark.line + 1)
+        if what == "gain set":
+            self._controller_key(value, path)
+        elif not self._model_info(value, path):
+            return None
+        holder[key] = value
+        return name
+
+    def _known_keys(self, value: dict, path: tuple, what: str) -> bool:
+        if what == "gain set":
+            allowed = set(inputs.gain_keys(str(path[-1]))[0]) | {"controller"}
+        else:
+            allowed = set(_keys(ModelParams)) | set(inputs.model_file_keys())
+        return set(value) <= allowed
+
+    def _controller_key(self, value: dict, path: tuple) -> None:
+        if "controller" not in value:
+            return
+        named = value.pop("controller")
+        if named != path[-1]:
+            source, line = self.lines.of_value(path + ("controller",))
+            self.found.report(source, line, path, f"{dotted(path + ('controller',))} = {named!r} does not match "
+                              f"the key gains.{path[-1]} it is referred from; allowed: {path[-1]}")
+
+    def _model_info(self, value: dict, path: tuple) -> bool:
+        """Check and drop the extra keys of a model file; False if it is not eq 4's model."""
+        from pydantic import ValidationError
+
+        info = {k: value.pop(k) for k in list(value) if k in inputs.model_file_keys()}
+        try:
+            checked = inputs.model_file_adapter().validate_python(info)
+        except ValidationError as exc:
+            self.found.extend(problems_of(exc, self.lines, inputs.model_file_class(), info, prefix=path))
+            return True
+        if (checked.order, checked.zeros) != (2, 0):
+            key = "order" if "order" in info else "zeros"
+            source, line = self.lines.of_key(path + (key,))
+            self.found.report(source, line, path, f"{dotted(path + ('order',))}: holds an order-{checked.order} "
+                              f"model with {checked.zeros} zeros; the controllers need eq 4's b/(s^2 + a1 s + a2); "
+                              "allowed: order 2 with 0 zeros (piezoctl identify --order 2 --zeros 0)")
+            return False
+        return True
 
 
-def _gain_set(gains: Section, name: str, base_dir: Path) -> GainSet:
-    default = GainSet(name, lam=0.0, alpha=0.0)
-    entry, source = _mapping_or_file(gains, name, base_dir, GAIN_KEYS[name],
-                                     GAIN_REQUIRED[name], file_only=("controller",))
-    if entry is None:
-        return replace(default, source=source)
-    if "controller" in entry.nodes:
-        node = entry.nodes["controller"]
-        value = entry.reader.value(node, entry.sub("controller"))
-        if value != name:
-            entry.reader.report(line_of(node), entry.sub("controller"),
-                                f"does not match the key gains.{name} it is referred from",
-                                name, value)
-    return GainSet(
-        controller=name,
-        lam=entry.number("lambda", default.lam, POSITIVE),
-        alpha=entry.number("alpha", default.alpha, POSITIVE),
-        k1=entry.number("k1", default.k1, POSITIVE),
-        kp=entry.number("kp", default.kp, NON_NEGATIVE),
-        kq=entry.number("kq", default.kq, NON_NEGATIVE),
-        rho=entry.number("rho", default.rho, POSITIVE),
-        learning_law=entry.choice("learning_law", default.learning_law, LEARNING_LAWS),
-        q_filter_hz=entry.number("q_filter_hz", default.q_filter_hz, NON_NEGATIVE),
-        ki=entry.number("ki", default.ki, NON_NEGATIVE),
-        kd=entry.number("kd", default.kd, NON_NEGATIVE),
-        tau_c_s=entry.number("tau_c_s", default.tau_c_s, POSITIVE),
-        d_filter_ratio=entry.number("d_filter_ratio", default.d_filter_ratio, POSITIVE),
-        notch_hz=entry.number("notch_hz", default.notch_hz, NON_NEGATIVE),
-        notch_q=entry.number("notch_q", default.notch_q, POSITIVE),
-        source=source,
-    )
-
-
-def _reference(section: Section | None, base_dir: Path) -> ReferenceConfig:
-    default = ReferenceConfig()
-    if section is None:
-        return default
-    shape = section.choice("shape", default.shape, REFERENCE_SHAPES)
-    file = _file_path(section, "file", base_dir)
-    if shape == "file" and file is None and "file" not in section.nodes:
-        section.reader.report(section.key_line("shape"), section.sub("file"),
-                              "missing: reference.shape = file needs a file",
-                              "a CSV or HDF5 file with one period of x_um")
-    return ReferenceConfig(
-        shape=shape,
-        trip_um=section.number("trip_um", default.trip_um, POSITIVE),
-        offset_um=section.number("offset_um", default.offset_um, ANY),
-        omega_rad_s=section.numbers("omega_rad_s", default.omega_rad_s, POSITIVE),
-        duration_s=section.number("duration_s", default.duration_s, POSITIVE),
-        smoothing_frac=section.number("smoothing_frac", default.smoothing_frac, _SMOOTHING),
-        file=file,
-    )
-
-
-def _file_path(section: Section, key: str, base_dir: Path) -> str | None:
-    """A path (relative to the config's folder) that must name an existing file."""
-    if key not in section.nodes:
-        return None
-    node = section.nodes[key]
-    value = section.reader.value(node, section.sub(key))
-    if value is NO_VALUE or value is None:  # `file: null`, as dump_config writes an unset path
-        return None
-    if not isinstance(value, str) or not value:
-        section.reader.report(line_of(node), section.sub(key), "expected a file path",
-                              "a path relative to the config file", value)
-        return None
-    name = str(base_dir / value)
-    if not Path(name).is_file():
-        section.reader.report(line_of(node), section.sub(key), f"refers to a missing file {name}",
-                              "an existing file", value)
-        return None
-    # Absolute, so that the resolved config written into a run folder still finds it.
-    return str(Path(name).resolve())
-
-
-def _stage(section: Section | None, base_dir: Path) -> StageConfig:
-    default = StageConfig()
-    if section is None:
-        return default
-    return StageConfig(
-        model=_model(section, "model", base_dir, default.model),
-        drift=_drift(section.section("drift", DRIFT_KEYS)),
-        hysteresis=_hysteresis(section.section("hysteresis", HYSTERESIS_KEYS)),
-        noise_v=section.number("noise_v", default.noise_v, NON_NEGATIVE),
-        seed=section.integer("seed", default.seed, NON_NEGATIVE),
-        adc_bits=section.integer("adc_bits", default.adc_bits, _BITS),
-        adc_range_v=section.pair("adc_range_v", default.adc_range_v),
-        dac_bits=section.integer("dac_bits", default.dac_bits, _BITS),
-        dac_range_v=section.pair("dac_range_v", default.dac_range_v),
-        amplifier_input_v=section.pair("amplifier_input_v", default.amplifier_input_v),
-        travel_um=section.pair("travel_um", default.travel_um),
-    )
-
-
-def _drift(section: Section | None) -> DriftConfig:
-    default = DriftConfig()
-    if section is None:
-        return default
-    return DriftConfig(
-        offset=section.number("offset", default.offset, ANY),
-        amplitude=section.number("amplitude", default.amplitude, ANY),
-        omega_rad_s=section.number("omega_rad_s", default.omega_rad_s, NON_NEGATIVE),
-    )
-
-
-def _hysteresis(section: Section | None) -> HysteresisConfig:
-    default = HysteresisConfig()
-    if section is None:
-        return default
-    return HysteresisConfig(
-        operators=section.integer("operators", default.operators, Interval(lo=1, hi=200)),
-        loop_width_frac=section.number("loop_width_frac", default.loop_width_frac,
-                                       Interval(lo=0, hi=0.5, hi_open=True)),
-        max_threshold_frac=section.number("max_threshold_frac", default.max_threshold_frac,
-                                          Interval(lo=0, hi=1, lo_open=True, hi_open=True)),
-        design_trip_um=section.number("design_trip_um", default.design_trip_um, POSITIVE),
-    )
-
-
-def _calibration(section: Section | None) -> CalibrationConfig:
-    default = CalibrationConfig()
-    if section is None:
-        return default
-    return CalibrationConfig(
-        omega_rad_s=section.number("omega_rad_s", default.omega_rad_s, POSITIVE),
-        periods=section.integer("periods", default.periods, Interval(lo=2)),
-        include_drift=section.boolean("include_drift", default.include_drift),
-        tolerance_um=section.number("tolerance_um", default.tolerance_um, POSITIVE),
-    )
-
-
-def _check_span(reader: Reader, reference: ReferenceConfig, stage: StageConfig,
-                reference_section: Section | None, stage_section: Section | None,
-                top: Section) -> None:
-    """Refuse a reference whose span leaves the stage travel."""
-    involved = {"reference", "reference.trip_um", "reference.offset_um",
-                "stage", "stage.travel_um"}
-    if involved & reader.failed:
+def _resolve_data_paths(data: Any, base_dir: Path, lines: Lines, found: Problems) -> None:
+    """Make ``reference.file`` and a ``calibration.feedforward`` file absolute, refusing missing files."""
+    if not isinstance(data, dict):
         return
-    lo = reference.offset_um
-    hi = reference.offset_um + reference.trip_um
+    for section, key, keep in (("reference", "file", ()), ("calibration", "feedforward", FEEDFORWARD_CHOICES)):
+        holder = data.get(section)
+        value = holder.get(key) if isinstance(holder, dict) else None
+        if not isinstance(value, str) or value in keep or not value:
+            continue
+        path = (section, key)
+        name = base_dir / value
+        if not name.is_file():
+            source, line = lines.of_value(path)
+            also = " or " + ", ".join(keep) if keep else ""
+            found.report(source, line, path, f"{dotted(path)} = {value!r} refers to a missing file {name}; "
+                         f"allowed: an existing file (relative to the config){also}")
+            del holder[key]
+        else:
+            # Absolute, so that the resolved config written into a run folder still finds it.
+            holder[key] = str(name.resolve())
+
+
+def _with_sources(cfg: Config, sources: dict[tuple, str]) -> Config:
+    """The config with ``source`` set on the model and gain sets read from files."""
+    if ("model",) in sources:
+        cfg = replace(cfg, model=replace(cfg.model, source=sources[("model",)]))
+    if ("stage", "model") in sources:
+        cfg = replace(cfg, stage=replace(cfg.stage, model=replace(cfg.stage.model, source=sources[("stage", "model")])))
+    gains = {name: replace(g, source=sources[("gains", name)]) if ("gains", name) in sources else g
+             for name, g in cfg.gains.items()}
+    return replace(cfg, gains=gains)
+
+
+def _cross_checks(cfg: Config, lines: Lines, failed: set[tuple] = frozenset()) -> list[Found]:  # type: ignore[assignment]
+    """The rules that span fields: the reference inside the travel, zeros below order, a file reference.
+
+    A rule involving a field that ``failed`` (or its section) is not checked.
+    """
+    def valid(*paths: tuple) -> bool:
+        return not any(p[: len(f)] == f for p in paths for f in failed)
+
+    found: list[Found] = []
+    ref, stage = cfg.reference, cfg.stage
+    lo, hi = ref.offset_um, ref.offset_um + ref.trip_um
     t_lo, t_hi = stage.travel_um
-    if t_lo <= lo and hi <= t_hi:
-        return
-    if reference_section is not None and reference_section.nodes.keys() & {"trip_um",
-                                                                            "offset_um"}:
-        key = "trip_um" if "trip_um" in reference_section.nodes else "offset_um"
-        line = line_of(reference_section.nodes[key])
-    elif stage_section is not None and "travel_um" in stage_section.nodes:
-        line = line_of(stage_section.nodes["travel_um"])
-    else:
-        line = top.line
-    reader.report(line, "reference", f"spans {lo!r}..{hi!r} µm (offset_um..offset_um + "
-                  f"trip_um), outside stage travel {t_lo!r}..{t_hi!r} µm",
-                  f"{t_lo!r} <= offset_um and offset_um + trip_um <= {t_hi!r} "
-                  "(stage.travel_um)")
-
-
-def _model_file(model: Section) -> bool:
-    """Check the optional keys of a model file; False if it cannot give eq 4's a1, a2, b."""
-    for key in ("a1_se", "a2_se", "b_se", "delay_s", "delay_se_s"):
-        model.number(key, 0.0, NON_NEGATIVE)
-    for key in ("fit_percent", "frf_fit_percent"):
-        model.number(key, 0.0, Interval(hi=100))
-    model.number("worst_coherence", 0.0, Interval(lo=0, hi=1))
-    model.number("dt_s", 1e-4, POSITIVE)
-    model.pair("band_hz", (1.0, 2.0))
-    for key in ("num", "den", "num_se", "den_se"):
-        model.numbers(key, (0.0,))
-    order = model.integer("order", 2, Interval(lo=1))
-    zeros = model.integer("zeros", 0, Interval(lo=0))
-    if (order, zeros) != (2, 0):
-        line = model.key_line("order" if "order" in model.nodes else "zeros")
-        model.reader.report(line, model.sub("order"), f"holds an order-{order} model with {zeros} "
-                            "zeros; the controllers need eq 4's b/(s^2 + a1 s + a2)",
-                            "order 2 with 0 zeros (piezoctl identify --order 2 --zeros 0)")
-        return False
-    missing = [key for key in MODEL_KEYS if key not in model.nodes]
-    for key in missing:
-        model.reader.report(model.line, model.sub(key), "missing required key",
-                            "a mapping with keys " + ", ".join(MODEL_KEYS + MODEL_FILE_KEYS)
-                            + " (required: " + ", ".join(MODEL_KEYS) + ")")
-    return True
+    if valid(("reference", "trip_um"), ("reference", "offset_um"), ("stage", "travel_um")) \
+            and not (t_lo <= lo and hi <= t_hi):
+        given = [p for p in (("reference", "trip_um"), ("reference", "offset_um"), ("stage", "travel_um"))
+                 if p in lines.key]
+        source, line = lines.of_key(given[0]) if given else lines.of_value(())
+        found.append(Found(source, line, ("reference",), f"reference: spans {lo!r}..{hi!r} µm (offset_um..offset_um"
+                           f" + trip_um), outside stage travel {t_lo!r}..{t_hi!r} µm; allowed: {t_lo!r} <= "
+                           f"offset_um and offset_um + trip_um <= {t_hi!r} (stage.travel_um)"))
+    ident = cfg.identification
+    if valid(("identification", "zeros"), ("identification", "order")) and ident.zeros >= ident.order:
+        source, line = lines.of_key(("identification", "zeros"))
+        found.append(Found(source, line, ("identification", "zeros"),
+                           f"identification.zeros = {ident.zeros} must be below order = {ident.order}; "
+                           f"allowed: 0 <= zeros < {ident.order}"))
+    if valid(("reference", "shape"), ("reference", "file")) and ref.shape == "file" and ref.file is None:
+        source, line = lines.of_key(("reference", "shape"))
+        found.append(Found(source, line, ("reference", "file"), "reference.file: missing: reference.shape = "
+                           "file needs a file; allowed: a CSV or HDF5 file with one period of x_um"))
+    if not math.isfinite(cfg.model.static_gain):
+        source, line = lines.of_key(("model",))
+        found.append(Found(source, line, ("model",), "model: b / a2 is not finite; allowed: a finite static gain"))
+    return found

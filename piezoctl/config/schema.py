@@ -1,10 +1,19 @@
-"""Typed configuration objects.
+"""Typed configuration objects: every config field, declared once.
 
-These frozen dataclasses are what the rest of piezoctl consumes; they are
-produced only by :func:`piezoctl.config.load_config`, which validates a YAML
-file against them.  Defaults reproduce the paper's set-up (Section 5 and 6.1),
-so a config may omit whole sections (``stage:``, ``calibration:``) and get the
-embedded virtual stage.
+These frozen dataclasses are what the rest of piezoctl consumes, and each
+field's annotation is also its rule: :mod:`piezoctl.config.fields` types carry
+the bounds, choices and shapes, pydantic validates a YAML file against them
+(:func:`piezoctl.config.load_config`), ``piezoctl schema`` prints their JSON
+Schema and :func:`piezoctl.config.dump_config` writes them back.  The allowed
+keys of a section are its fields (``lambda`` is the YAML name of ``lam``);
+a default is the value an omitted key takes.  Defaults reproduce the paper's
+set-up (Section 5 and 6.1), so a config may omit whole sections (``stage:``,
+``calibration:``) and get the embedded virtual stage.
+
+The bounds are what is physically and numerically meaningful for a 90 µm
+stage sampled at 1 Hz..1 MHz, so that no accepted value can overflow a
+computation or ask for an absurd allocation (what a run will allocate is
+checked as a whole by :func:`piezoctl.config.budget.check_run_size`).
 
 Units are part of every field name or docstring: positions the user writes are
 in µm, voltages in V, times in s, angular velocities in rad/s.  Model
@@ -14,10 +23,48 @@ coefficients are in sensor-volt units (1 V = 10 µm, eq 4).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from pydantic import ConfigDict, Field
+
+from piezoctl.config.fields import (
+    Bits,
+    Boolean,
+    FileRef,
+    Required,
+    String,
+    Uses,
+    choice,
+    choices,
+    integer,
+    number,
+    numbers,
+    pair,
+    pattern,
+    sweep_values,
+)
+from piezoctl.units import AMPLIFIER_INPUT_V, UM_PER_V
 
 CONTROLLERS = ("emk", "observer", "proposed", "pid")
 LEARNING_LAWS = ("continuous", "literal")
 REFERENCE_SHAPES = ("sine", "triangle", "file")
+DEVICE_AREFS = ("ground", "common", "diff", "other")
+COMPARE_EXECUTORS = ("processes", "serial", "local")
+
+#: Every section refuses keys it does not declare.
+STRICT = ConfigDict(extra="forbid", validate_by_name=True, validate_by_alias=True)
+
+#: Largest gain accepted (λ, α, k1, kp, kq, ρ, ...): far beyond any stable design at 1 MHz,
+#: small enough that products with states and ΔT stay finite.
+GAIN_MAX = 1.0e9
+#: Largest angular velocity, rad/s (10 kHz sampling resolves a sine up to ~6e3 rad/s).
+OMEGA_MAX = 1.0e4
+#: Voltages anywhere in the chain, V (the E-505 output reaches 130 V).
+VOLTS_MAX = 1.0e3
+#: Positions, µm (the P-517.3CD travels 100 µm).
+UM_MAX = 1.0e4
+#: Longest run, s (an hour of 10 kHz samples is 36 M samples).
+DURATION_MAX_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -36,15 +83,53 @@ class ModelParams:
         File the model was read from, for provenance.
     """
 
-    a1: float = 1.65e3
-    a2: float = 5.19e5
-    b: float = 5.53e5
-    source: str | None = None
+    __pydantic_config__ = STRICT
+
+    a1: Annotated[number(ge=0.0, le=1.0e7), Required()] = 1.65e3
+    a2: Annotated[number(ge=1.0, le=1.0e12), Required()] = 5.19e5
+    b: Annotated[number(ge=1.0e-6, le=1.0e15), Required()] = 5.53e5
+    source: str | None = field(default=None, metadata={"provenance": True})
 
     @property
     def static_gain(self) -> float:
         """DC gain ``b / a2`` in sensor V per amplifier-input V."""
         return self.b / self.a2
+
+
+@dataclass(frozen=True)
+class ModelFileInfo:
+    """What a model file (the ``model.yaml`` of ``piezoctl identify``) carries besides a1, a2, b.
+
+    Provenance and uncertainty: read and checked, not used by the controllers.
+    ``order`` and ``zeros`` must describe eq 4's model (2 poles, no zero).
+    """
+
+    __pydantic_config__ = STRICT
+
+    a1_se: number(ge=0.0) = 0.0
+    a2_se: number(ge=0.0) = 0.0
+    b_se: number(ge=0.0) = 0.0
+    delay_s: number(ge=0.0, le=1.0) = 0.0
+    delay_se_s: number(ge=0.0) = 0.0
+    order: integer(ge=1, le=12) = 2
+    zeros: integer(ge=0, le=11) = 0
+    num: numbers() = (0.0,)
+    den: numbers() = (0.0,)
+    num_se: numbers() = (0.0,)
+    den_se: numbers() = (0.0,)
+    fit_percent: number(le=100.0) = 0.0
+    frf_fit_percent: number(le=100.0) = 0.0
+    worst_coherence: number(ge=0.0, le=1.0) = 0.0
+    band_hz: pair(ge=0.0, le=1.0e6) = (1.0, 2.0)
+    dt_s: number(gt=0.0, le=1.0) = 1.0e-4
+    data: Any = None
+    device: Any = None
+    identified_utc: Any = None
+    piezoctl_version: Any = None
+
+
+_GAIN = {"gt": 0.0, "le": GAIN_MAX}
+_LAWS = ("emk", "observer", "proposed")
 
 
 @dataclass(frozen=True)
@@ -92,22 +177,39 @@ class GainSet:
         File the gain set was read from.
     """
 
+    __pydantic_config__ = STRICT
+
     controller: str
-    lam: float
-    alpha: float
-    k1: float = 0.0
-    kp: float = 0.0
-    kq: float = 0.0
-    rho: float = 1.0e5
-    learning_law: str = "continuous"
-    q_filter_hz: float = 0.0
-    ki: float = 0.0
-    kd: float = 0.0
-    tau_c_s: float = 1.0e-3
-    d_filter_ratio: float = 10.0
-    notch_hz: float = 0.0
-    notch_q: float = 1.0
-    source: str | None = None
+    lam: Annotated[number(**_GAIN, alias="lambda"), Uses(_LAWS, required=_LAWS)] = 0.0
+    alpha: Annotated[number(**_GAIN), Uses(_LAWS, required=_LAWS)] = 0.0
+    k1: Annotated[number(**_GAIN), Uses(("observer", "proposed"), required=("observer", "proposed"))] = 0.0
+    kp: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("proposed", "pid"), required=("proposed",))] = 0.0
+    kq: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("proposed",), required=("proposed",))] = 0.0
+    rho: Annotated[number(**_GAIN), Uses(("proposed",))] = 1.0e5
+    learning_law: Annotated[choice(*LEARNING_LAWS), Uses(("proposed",))] = "continuous"
+    q_filter_hz: Annotated[number(ge=0.0, le=1.0e6), Uses(("proposed",))] = 0.0
+    ki: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
+    kd: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
+    tau_c_s: Annotated[number(gt=0.0, le=10.0), Uses(("pid",))] = 1.0e-3
+    d_filter_ratio: Annotated[number(gt=0.0, le=1.0e6), Uses(("pid",))] = 10.0
+    notch_hz: Annotated[number(ge=0.0, le=1.0e6), Uses(("pid",))] = 0.0
+    notch_q: Annotated[number(gt=0.0, le=1.0e6), Uses(("pid",))] = 1.0
+    source: str | None = field(default=None, metadata={"provenance": True})
+
+
+def default_gains() -> dict[str, GainSet]:
+    """The three gain sets of Table 1, used when a config has no ``gains:``.
+
+    Returns
+    -------
+    dict of str to GainSet
+        ``emk``, ``observer`` and ``proposed``.
+    """
+    return {
+        "emk": GainSet("emk", lam=90.0, alpha=4130.0),
+        "observer": GainSet("observer", lam=90.0, alpha=4130.0, k1=530.0),
+        "proposed": GainSet("proposed", lam=90.0, alpha=4130.0, k1=530.0, kp=6000.0, kq=19.0),
+    }
 
 
 @dataclass(frozen=True)
@@ -138,22 +240,26 @@ class ReferenceConfig:
         period of positions, µm, evenly spaced; resolved relative to the config.
     """
 
-    shape: str = "sine"
-    trip_um: float = 90.0
-    offset_um: float = 0.0
-    omega_rad_s: tuple[float, ...] = (10.0, 30.0, 50.0)
-    duration_s: float = 5.0
-    smoothing_frac: float = 0.05
-    file: str | None = None
+    __pydantic_config__ = STRICT
+
+    shape: choice(*REFERENCE_SHAPES) = "sine"
+    trip_um: number(gt=0.0, le=UM_MAX) = 90.0
+    offset_um: number(ge=-UM_MAX, le=UM_MAX) = 0.0
+    omega_rad_s: numbers(gt=0.0, le=OMEGA_MAX) = (10.0, 30.0, 50.0)
+    duration_s: number(gt=0.0, le=DURATION_MAX_S) = 5.0
+    smoothing_frac: number(gt=0.0, le=1.0) = 0.05
+    file: Annotated[String | None, Field(json_schema_extra={"format": "path"})] = None
 
 
 @dataclass(frozen=True)
 class DriftConfig:
     """Thermal drift ``d(t) = offset + amplitude · sin(omega · t)``, sensor V/s^2."""
 
-    offset: float = 1.0e5
-    amplitude: float = 3.0e3
-    omega_rad_s: float = 1.0e-3
+    __pydantic_config__ = STRICT
+
+    offset: number(ge=-1.0e9, le=1.0e9) = 1.0e5
+    amplitude: number(ge=-1.0e9, le=1.0e9) = 3.0e3
+    omega_rad_s: number(ge=0.0, le=OMEGA_MAX) = 1.0e-3
 
 
 @dataclass(frozen=True)
@@ -178,10 +284,15 @@ class HysteresisConfig:
         trips see narrower loops, as on a real stack.
     """
 
-    operators: int = 12
-    loop_width_frac: float = 0.13
-    max_threshold_frac: float = 0.9
-    design_trip_um: float = 90.0
+    __pydantic_config__ = STRICT
+
+    operators: integer(ge=1, le=200) = 12
+    loop_width_frac: number(ge=0.0, lt=0.5) = 0.13
+    max_threshold_frac: number(gt=0.0, lt=1.0) = 0.9
+    design_trip_um: number(gt=0.0, le=UM_MAX) = 90.0
+
+
+_VOLTS = {"ge": -VOLTS_MAX, "le": VOLTS_MAX}
 
 
 @dataclass(frozen=True)
@@ -210,17 +321,19 @@ class StageConfig:
         Stage travel, µm; references outside it are refused.
     """
 
-    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
+    __pydantic_config__ = STRICT
+
+    model: Annotated[ModelParams, FileRef("model")] = field(default_factory=lambda: ModelParams(a1=650.0))
     drift: DriftConfig = field(default_factory=DriftConfig)
     hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
-    noise_v: float = 1.0e-3
-    seed: int = 0
-    adc_bits: int = 16
-    adc_range_v: tuple[float, float] = (-10.0, 10.0)
-    dac_bits: int = 16
-    dac_range_v: tuple[float, float] = (-10.0, 10.0)
-    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
-    travel_um: tuple[float, float] = (0.0, 100.0)
+    noise_v: number(ge=0.0, le=1.0) = 1.0e-3
+    seed: integer(ge=0, le=2**63 - 1) = 0
+    adc_bits: Bits = 16
+    adc_range_v: pair(**_VOLTS) = (-10.0, 10.0)
+    dac_bits: Bits = 16
+    dac_range_v: pair(**_VOLTS) = (-10.0, 10.0)
+    amplifier_input_v: pair(**_VOLTS) = AMPLIFIER_INPUT_V
+    travel_um: pair(ge=-UM_MAX, le=UM_MAX) = (0.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -240,48 +353,23 @@ class CalibrationConfig:
         feedforward would silently cancel it.
     tolerance_um : float
         How closely the output must span the reference's trip, µm.
+    feedforward : str
+        The static-hysteresis feedforward of eq 5-7: ``calibrated`` (default: calibrated
+        from this section), ``off`` (none), or the path of a ``hysteresis.h5`` (relative
+        to the config) to use instead.
     """
 
-    omega_rad_s: float = 1.0
-    periods: int = 2
-    include_drift: bool = False
-    tolerance_um: float = 0.05
+    __pydantic_config__ = STRICT
+
+    omega_rad_s: number(ge=1.0e-2, le=1.0e3) = 1.0
+    periods: integer(ge=2, le=1000) = 2
+    include_drift: Boolean = False
+    tolerance_um: number(gt=0.0, le=100.0) = 0.05
+    feedforward: Annotated[String, Field(json_schema_extra={"examples": ["calibrated", "off", "hysteresis.h5"]})] = (
+        "calibrated")
 
 
-@dataclass(frozen=True)
-class Config:
-    """A whole, validated experiment configuration.
-
-    Attributes
-    ----------
-    dt_s : float
-        Sampling period ΔT, s.
-    model : ModelParams
-        Nominal model the controllers use (eq 4).
-    gains : dict of str to GainSet
-        Gain sets keyed by controller name.
-    reference, stage, calibration, device, identification, compare
-        See their classes.
-    source : str or None
-        Path of the YAML file.
-    text : str
-        The YAML text as read, for provenance.
-    """
-
-    dt_s: float = 1.0e-4
-    model: ModelParams = field(default_factory=ModelParams)
-    gains: dict[str, GainSet] = field(default_factory=dict)
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    stage: StageConfig = field(default_factory=StageConfig)
-    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
-    device: DeviceConfig = field(default_factory=lambda: DeviceConfig())
-    identification: IdentificationConfig = field(default_factory=lambda: IdentificationConfig())
-    compare: CompareConfig = field(default_factory=lambda: CompareConfig())
-    source: str | None = None
-    text: str = ""
-
-
-DEVICE_AREFS = ("ground", "common", "diff", "other")
+_INDEX = {"ge": 0, "le": 64}
 
 
 @dataclass(frozen=True)
@@ -358,44 +446,56 @@ class DeviceConfig:
     fault_latch : str
         File holding a latched fault; empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
         else ``~/.local/state/piezoctl/fault.latch``.
+    max_stall_ms : float or None
+        Longest stall of the loop (no sample for this long) before the session aborts, ms;
+        null: the device kind's default.
+    max_consecutive_missed : int or None
+        Missed deadlines in a row before the session aborts; null: the device kind's default.
+    max_missed_fraction : float or None
+        Largest fraction of missed deadlines over the session, 0..1; null: the device kind's default.
     """
 
-    ai_subdevice: int = 0
-    ai_channel: int = 0
-    ai_range: int = 0
-    ai_range_v: tuple[float, float] = (-10.0, 10.0)
-    ai_bits: int = 16
-    ao_subdevice: int = 1
-    ao_channel: int = 0
-    ao_range: int = 0
-    ao_range_v: tuple[float, float] = (-10.0, 10.0)
-    ao_bits: int = 16
-    aref: str = "ground"
-    sensor_um_per_v: float = 10.0
-    sensor_offset_v: float = 0.0
-    amplifier_gain: float = 10.0
-    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
-    amplifier_output_v: tuple[float, float] = (-30.0, 130.0)
-    envelope_v: tuple[float, float] = (-2.0, 10.0)
-    safe_v: float = 0.0
-    slew_v_per_s: float = 1.0e4
-    ramp_v_per_s: float = 100.0
-    settle_s: float = 0.02
-    travel_margin_um: float = 0.0
-    following_error_um: float = 10.0
-    following_error_s: float = 0.01
-    saturation_s: float = 0.05
-    stuck_samples: int = 500
-    stuck_du_v: float = 0.5
-    read_timeout_s: float = 0.01
-    overrun_budget: int = 0
-    grace_s: float = 0.05
-    pace: bool = True
-    latency_samples: int = 1
-    realtime: bool = True
-    rt_priority: int = 80
-    cpu: int = -1
-    fault_latch: str = ""
+    __pydantic_config__ = STRICT
+
+    ai_subdevice: integer(**_INDEX) = 0
+    ai_channel: integer(**_INDEX) = 0
+    ai_range: integer(**_INDEX) = 0
+    ai_range_v: pair(**_VOLTS) = (-10.0, 10.0)
+    ai_bits: integer(ge=8, le=24) = 16
+    ao_subdevice: integer(**_INDEX) = 1
+    ao_channel: integer(**_INDEX) = 0
+    ao_range: integer(**_INDEX) = 0
+    ao_range_v: pair(**_VOLTS) = (-10.0, 10.0)
+    ao_bits: integer(ge=8, le=24) = 16
+    aref: choice(*DEVICE_AREFS) = "ground"
+    sensor_um_per_v: number(gt=0.0, le=1.0e4) = UM_PER_V
+    sensor_offset_v: number(**_VOLTS) = 0.0
+    amplifier_gain: number(gt=0.0, le=1.0e3) = 10.0
+    amplifier_input_v: pair(**_VOLTS) = AMPLIFIER_INPUT_V
+    amplifier_output_v: pair(**_VOLTS) = (-30.0, 130.0)
+    envelope_v: pair(**_VOLTS) = (-2.0, 10.0)
+    safe_v: number(**_VOLTS) = 0.0
+    slew_v_per_s: number(gt=0.0, le=1.0e8) = 1.0e4
+    ramp_v_per_s: number(gt=0.0, le=1.0e8) = 100.0
+    settle_s: number(ge=0.0, le=60.0) = 0.02
+    travel_margin_um: number(ge=0.0, le=UM_MAX) = 0.0
+    following_error_um: number(gt=0.0, le=UM_MAX) = 10.0
+    following_error_s: number(ge=0.0, le=60.0) = 0.01
+    saturation_s: number(ge=0.0, le=60.0) = 0.05
+    stuck_samples: integer(ge=2, le=10**9) = 500
+    stuck_du_v: number(gt=0.0, le=VOLTS_MAX) = 0.5
+    read_timeout_s: number(gt=0.0, le=60.0) = 0.01
+    overrun_budget: integer(ge=0, le=10**9) = 0
+    grace_s: number(ge=0.0, le=60.0) = 0.05
+    pace: Boolean = True
+    latency_samples: integer(ge=0, le=100) = 1
+    realtime: Boolean = True
+    rt_priority: integer(ge=1, le=99) = 80
+    cpu: integer(ge=-1, le=4096) = -1
+    fault_latch: String = ""
+    max_stall_ms: number(ge=0.0, le=1.0e4, null=True) = None
+    max_consecutive_missed: integer(ge=0, le=10**9, null=True) = None
+    max_missed_fraction: number(ge=0.0, le=1.0, null=True) = None
 
 
 @dataclass(frozen=True)
@@ -440,21 +540,28 @@ class IdentificationConfig:
         ``min_coherence`` for the fit to be trusted, in (0, 1].
     """
 
-    amplitude_v: float = 0.1
-    offset_v: float = 4.0
-    band_hz: tuple[float, float] = (1.0, 2000.0)
-    duration_s: float = 20.0
-    settle_s: float = 0.5
-    segment_s: float = 0.0
-    order: int = 2
-    zeros: int = 0
-    delay_s: float = 0.0
-    fit_delay: bool = False
-    min_coherence: float = 0.5
-    min_coverage: float = 0.5
+    __pydantic_config__ = STRICT
+
+    amplitude_v: number(gt=0.0, le=VOLTS_MAX) = 0.1
+    offset_v: number(**_VOLTS) = 4.0
+    band_hz: pair(gt=0.0, le=1.0e6) = (1.0, 2000.0)
+    duration_s: number(gt=0.0, le=DURATION_MAX_S) = 20.0
+    settle_s: number(ge=0.0, le=60.0) = 0.5
+    segment_s: number(ge=0.0, le=DURATION_MAX_S) = 0.0
+    order: integer(ge=1, le=12) = 2
+    zeros: integer(ge=0, le=11) = 0
+    delay_s: number(ge=0.0, le=1.0) = 0.0
+    fit_delay: Boolean = False
+    min_coherence: number(ge=0.0, lt=1.0) = 0.5
+    min_coverage: number(gt=0.0, le=1.0) = 0.5
 
 
-COMPARE_EXECUTORS = ("processes", "serial", "local")
+_SWEEP_PATH = pattern(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)+", "is not a dotted config path",
+                      "a path such as proposed.kp or stage.noise_v")
+_EXECUTOR = pattern("|".join(COMPARE_EXECUTORS) + r"|(tcp|tls)://\S+", "is not a known executor",
+                    ", ".join(COMPARE_EXECUTORS) + " or tcp://HOST:PORT")
+_TRACES = pattern(r"auto|all|none|first:\d+", "is not a traces policy",
+                  "auto, all, none or first:N (N >= 0 an integer)")
 
 
 @dataclass(frozen=True)
@@ -485,10 +592,47 @@ class CompareConfig:
         of its samples fails as saturated.
     """
 
-    controllers: tuple[str, ...] = ()
-    sweep: dict[str, tuple] = field(default_factory=dict)
-    executor: str = "processes"
-    workers: int = 0
-    thresholds: dict[str, float] = field(default_factory=dict)
-    traces: str = "auto"
-    saturation_frac: float = 0.05
+    __pydantic_config__ = STRICT
+
+    controllers: choices(*CONTROLLERS) = ()
+    sweep: dict[_SWEEP_PATH, sweep_values()] = field(default_factory=dict)
+    executor: _EXECUTOR = "processes"
+    workers: integer(ge=0, le=1024) = 0
+    thresholds: dict[choice(*CONTROLLERS), number(gt=0.0, le=UM_MAX)] = field(default_factory=dict)
+    traces: _TRACES = "auto"
+    saturation_frac: number(gt=0.0, le=1.0) = 0.05
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole, validated experiment configuration.
+
+    Attributes
+    ----------
+    dt_s : float
+        Sampling period ΔT, s.
+    model : ModelParams
+        Nominal model the controllers use (eq 4).
+    gains : dict of str to GainSet
+        Gain sets keyed by controller name.
+    reference, stage, calibration, device, identification, compare
+        See their classes.
+    source : str or None
+        Path of the YAML file.
+    text : str
+        The YAML text as read, for provenance.
+    """
+
+    __pydantic_config__ = STRICT
+
+    dt_s: number(ge=1.0e-6, le=1.0e-2) = 1.0e-4
+    model: Annotated[ModelParams, FileRef("model")] = field(default_factory=ModelParams)
+    gains: Annotated[dict[str, GainSet], FileRef("gain set")] = field(default_factory=default_gains)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    stage: StageConfig = field(default_factory=StageConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    compare: CompareConfig = field(default_factory=CompareConfig)
+    source: str | None = field(default=None, metadata={"provenance": True})
+    text: str = field(default="", metadata={"provenance": True})
