@@ -454,3 +454,129 @@ def test_round_trip_of_a_changed_config(tmp_path):
     again = load_config_text(dumped)
     assert strip(again) == strip(cfg)
     assert list(again.gains) == ["proposed", "emk"]
+
+
+# -- hostile and unbounded input (issue 15, items 11-13) -----------------------
+
+
+@pytest.mark.parametrize("text, path, allowed", [
+    ("dt_s: 1e-12\n", "dt_s", "1e-06 <= dt_s <= 0.01"),
+    ("reference: {duration_s: 1e7}\n", "reference.duration_s", "0 < duration_s <= 3600"),
+    ("calibration: {periods: 1e9}\n", "calibration.periods", "2 <= periods <= 1000"),
+    ("calibration: {omega_rad_s: 1e-9}\n", "calibration.omega_rad_s", "0.01 <= omega_rad_s <= 1000"),
+    ("gains: {emk: {lambda: 1e300, alpha: 1}}\n", "gains.emk.lambda", "0 < lambda <= 1e+09"),
+    ("model: {a1: 1, a2: 1e-300, b: 1}\n", "model.a2", "1 <= a2 <= 1e+12"),
+    ("model: {a1: 1, a2: 1, b: 1e-300}\n", "model.b", "1e-06 <= b <= 1e+15"),
+    ("stage: {seed: 1e29}\n", "stage.seed", "0 <= seed <= 9223372036854775807"),
+    ("device: {max_missed_fraction: 2}\n", "device.max_missed_fraction", "0 <= max_missed_fraction <= 1"),
+])
+def test_values_beyond_physical_bounds_are_refused(text, path, allowed):
+    message = only_problem(text)
+    assert message.startswith(f"{BAD}:1: {path} = "), message
+    assert f"allowed: {allowed}" in message or allowed in message
+
+
+def test_a_run_too_large_to_allocate_is_refused_with_its_estimate(monkeypatch):
+    from piezoctl.config import check_run_size, run_bytes
+
+    # 1e-6 s for 3000 s is 3e9 samples: 32 arrays of 8 bytes each, ~715 GiB.
+    assert run_bytes(3000.0, 1e-6) == (3_000_000_000 + 1) * 32 * 8
+    message = only_problem("dt_s: 1e-6\nreference: {duration_s: 3000}\n")
+    assert message.startswith(f"{BAD}:2: reference.duration_s: a tracking run of 3000 s at dt_s = 1e-06 s")
+    assert "about 715 GiB" in message and "allowed: at most" in message
+    # The limit is the user's to raise; a duration changed after loading is checked by the caller.
+    monkeypatch.setenv("PIEZOCTL_MAX_RUN_BYTES", str(100 * 2**20))
+    cfg = load_config_text("dt_s: 1e-4\nreference: {duration_s: 1}\n")  # 10 001 samples, 2.4 MiB
+    with pytest.raises(ConfigError, match=r"a tracking run of 100 s .* about 0.238 GiB"):
+        check_run_size(cfg, duration_s=100.0)
+    check_run_size(cfg, duration_s=4.0)
+
+
+def test_calibration_too_long_to_allocate_is_refused(monkeypatch):
+    monkeypatch.setenv("PIEZOCTL_MAX_RUN_BYTES", str(2**30))
+    # 1000 periods at 0.01 rad/s: 6.3e5 s, 6.3e9 samples at 1e-4 s.
+    message = only_problem("calibration:\n  omega_rad_s: 0.01\n  periods: 1000\n")
+    assert message.startswith(f"{BAD}:3: calibration.periods: the calibration of 628319 s")
+
+
+def test_deep_nesting_is_one_line():
+    message = only_problem("a: " + "[" * 20000 + "]" * 20000 + "\n")
+    assert message.startswith(f"{BAD}:1: nesting deeper than 32 levels")
+
+
+def test_large_document_is_refused_unread(tmp_path):
+    big = tmp_path / "big.yaml"
+    big.write_text("# padding\n" * 200_000)
+    with pytest.raises(ConfigError, match=r"big.yaml: file is 2000000 bytes; allowed: a config of at most 1048576"):
+        load_config(big)
+    assert only_problem("x" * (2 << 20)).startswith(f"{BAD}:1: document is 2097152 characters")
+
+
+def _alias_bomb(levels: int = 9) -> str:
+    lines = ["a0: &a0 [1, 2, 3, 4, 5, 6, 7, 8, 9]"]
+    lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, levels)]
+    return "\n".join(lines) + f"\ncompare:\n  sweep:\n    proposed.kp: *a{levels - 1}\n"
+
+
+def test_alias_bomb_is_refused_without_expanding_it():
+    from piezoctl.config.yamlio import MAX_NODES, compose, expanded_size
+
+    text = _alias_bomb()  # 9**9 = 387 M leaves once expanded
+    with pytest.raises(ConfigError) as info:
+        compose(text, BAD)
+    assert info.value.problems == [f"{BAD}:1: document expands to more than {MAX_NODES} nodes (aliases counted "
+                                   f"at each use); allowed: a config of at most {MAX_NODES} values"]
+    # Counted on the graph: the count is exact for a small bomb, and capped (never built) for a big one.
+    small = yaml.compose("a: &a [1, 2]\nb: [*a, *a, *a]\n")
+    assert expanded_size(small) == 1 + (1 + 3) + (1 + 1 + 3 * 3)
+    assert expanded_size(yaml.compose(text)) == MAX_NODES + 1
+
+
+def test_aliases_within_the_limit_still_work_and_dump_expanded():
+    cfg = load_config_text("compare:\n  sweep:\n    proposed.kp: &k [3000, 6000]\n    proposed.kq: *k\n")
+    assert cfg.compare.sweep == {"proposed.kp": (3000, 6000), "proposed.kq": (3000, 6000)}
+    dumped = dump_config(cfg)
+    assert "&" not in dumped and "*" not in dumped  # no anchors: the dump is what it says
+    assert load_config_text(dumped).compare.sweep == cfg.compare.sweep
+
+
+SECRET = "root:$6$s3cr3t-hash:19000:0:99999:7:::"
+
+
+@pytest.mark.parametrize("contents", [
+    SECRET + "\n",                                  # not YAML mapping: a plain scalar
+    "root: " + SECRET + "\ndaemon: x\n",            # a mapping, but not of gain-set keys
+    "lambda: [" + SECRET + "\n",                    # a syntax error
+])
+def test_a_file_outside_the_config_folder_is_never_echoed(tmp_path, contents):
+    secret = tmp_path / "etc" / "shadow"
+    secret.parent.mkdir()
+    secret.write_text(contents)
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    message = only_problem("gains:\n  emk: ../etc/shadow\n", base_dir=folder)
+    assert message.startswith(f"{BAD}:2: gains.emk = '../etc/shadow' refers to {folder / '../etc/shadow'}")
+    assert "outside the config's folder" in message
+    assert "s3cr3t" not in message and "$6$" not in message and "daemon" not in message
+
+
+def test_a_non_mapping_file_inside_the_folder_is_not_echoed(tmp_path):
+    (tmp_path / "notes.yaml").write_text("private words\n")
+    message = only_problem("model: notes.yaml\n", base_dir=tmp_path)
+    assert "which is not a YAML mapping" in message and "private" not in message
+
+
+def test_a_valid_model_file_outside_the_folder_is_read(tmp_path):
+    cfg = load_config_text(f"model: {MODEL_FILE}\n", base_dir=tmp_path)
+    assert cfg.model.source == str(MODEL_FILE) and cfg.model.a1 == 1.65e3
+
+
+def test_fields_other_commands_need_are_declared():
+    cfg = load_config_text("device: {max_stall_ms: 2.5, max_consecutive_missed: 3, max_missed_fraction: null}\n"
+                           "calibration: {feedforward: off}\n")
+    assert (cfg.device.max_stall_ms, cfg.device.max_consecutive_missed, cfg.device.max_missed_fraction) == (
+        2.5, 3, None)
+    assert cfg.calibration.feedforward == "off"  # YAML 1.1 reads `off` as false; it means the choice
+    assert load_config_text("dt_s: 1.0e-4").calibration.feedforward == "calibrated"
+    message = only_problem("calibration: {feedforward: nope.h5}\n")
+    assert "calibration.feedforward = 'nope.h5' refers to a missing file" in message

@@ -78,6 +78,9 @@ class Bounds:
     le: float | None = None
     integer: bool = False
 
+    def _fmt(self, x: float) -> str:
+        return str(int(x)) if self.integer and float(x).is_integer() else _fmt(x)
+
     def allowed(self) -> str:
         """``'0 < {name} <= 0.01'``; ``{name}`` is filled in with the key."""
         text = "{name}"
@@ -86,9 +89,9 @@ class Bounds:
         if lo[1] is None and hi[1] is None:
             text = "{name} any finite number"
         if lo[1] is not None:
-            text = f"{_fmt(lo[1])} {lo[0]} {text}"
+            text = f"{self._fmt(lo[1])} {lo[0]} {text}"
         if hi[1] is not None:
-            text = f"{text} {hi[0]} {_fmt(hi[1])}"
+            text = f"{text} {hi[0]} {self._fmt(hi[1])}"
         return ("an integer, " if self.integer else "") + text
 
     def problem(self, x: float) -> str | None:
@@ -96,7 +99,7 @@ class Bounds:
         for bound, bad, sign in ((self.gt, x <= (self.gt or 0), ">"), (self.ge, x < (self.ge or 0), ">="),
                                  (self.lt, x >= (self.lt or 0), "<"), (self.le, x > (self.le or 0), "<=")):
             if bound is not None and bad:
-                return f"must be {sign} {_fmt(bound)}"
+                return f"must be {sign} {self._fmt(bound)}"
         return None
 
     def check(self, x: Any) -> Any:
@@ -203,6 +206,14 @@ def _string_check(value: Any) -> str:
 
 #: A string (a number is not turned into one).
 String = Annotated[str, BeforeValidator(_string_check)]
+
+
+def _off_check(value: Any) -> str:
+    return "off" if value is False else _string_check(value)
+
+
+#: A string where YAML 1.1's ``off`` (read as false) means the string ``'off'``.
+OffString = Annotated[str, BeforeValidator(_off_check)]
 
 
 def suggest(word: Any, choices: Any) -> str:

@@ -60,6 +60,7 @@ def one_error(error: dict, lines: Lines, root: Any, data: Any, prefix: tuple = (
     ``root`` is the input class and ``data`` the data validated; ``prefix`` the
     path of that data in the config (for lines and messages).
     """
+    of_key = "[key]" in error["loc"]  # the key of a free-form mapping is refused, not its value
     loc = tuple(p for p in error["loc"] if p != "[key]")
     full = prefix + loc
     path = dotted(full)
@@ -78,8 +79,8 @@ def one_error(error: dict, lines: Lines, root: Any, data: Any, prefix: tuple = (
         if parent is not None and parent.__required__:
             allowed += " (required: " + ", ".join(parent.__required__) + ")"
         return Found(source, line, full, f"{path}: missing required key; allowed: {allowed}")
-    given, value = _get(data, loc)
-    if "value" in ctx:
+    given, value = (False, None) if of_key else _get(data, loc)
+    if "value" in ctx and not of_key:
         given, value = True, ctx["value"]
     source, line = lines.of_value(full)
     head = f"{path} = {show(value)} " if given else f"{path}: "

@@ -31,6 +31,7 @@ from piezoctl.config.fields import (
     Bits,
     Boolean,
     FileRef,
+    OffString,
     Required,
     String,
     Uses,
@@ -365,7 +366,7 @@ class CalibrationConfig:
     periods: integer(ge=2, le=1000) = 2
     include_drift: Boolean = False
     tolerance_um: number(gt=0.0, le=100.0) = 0.05
-    feedforward: Annotated[String, Field(json_schema_extra={"examples": ["calibrated", "off", "hysteresis.h5"]})] = (
+    feedforward: Annotated[OffString, Field(json_schema_extra={"examples": ["calibrated", "off", "hysteresis.h5"]})] = (
         "calibrated")
 
 
