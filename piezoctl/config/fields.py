@@ -255,6 +255,16 @@ def pair(*, gt: float | None = None, ge: float | None = None, le: float | None =
     return Annotated[tuple[element, element], BeforeValidator(shape), AfterValidator(order), Field(**field)]
 
 
+@dataclass(frozen=True)
+class ScalarOrList:
+    """JSON Schema of a field that takes one item or a non-empty list of them."""
+
+    def __get_pydantic_json_schema__(self, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> dict:
+        array = handler(schema)
+        item = array.get("items", {})
+        return {"anyOf": [item, {**array, "minItems": 1}]}
+
+
 def numbers(*, gt: float | None = None, ge: float | None = None, le: float | None = None, **field: Any) -> Any:
     """A number or a non-empty list of numbers, each within the bounds; read as a tuple."""
     bounds = Bounds(gt, ge, None, le)
@@ -267,7 +277,7 @@ def numbers(*, gt: float | None = None, ge: float | None = None, le: float | Non
         return [value]
 
     element = number(gt=gt, ge=ge, le=le)
-    return Annotated[tuple[element, ...], BeforeValidator(listed), Field(min_length=1, **field)]
+    return Annotated[tuple[element, ...], BeforeValidator(listed), ScalarOrList(), Field(**field)]
 
 
 def choices(*allowed: str, **field: Any) -> Any:
@@ -280,7 +290,8 @@ def choices(*allowed: str, **field: Any) -> Any:
 
     from pydantic import AfterValidator
 
-    return Annotated[tuple[choice(*allowed), ...], BeforeValidator(listed), AfterValidator(unique), Field(**field)]
+    return Annotated[tuple[choice(*allowed), ...], BeforeValidator(listed), AfterValidator(unique), ScalarOrList(),
+                     Field(**field)]
 
 
 def pattern(regex: str, problem: str, allowed: str, **field: Any) -> Any:

@@ -140,7 +140,8 @@ def gain_set_type(controller: str) -> Any:
         spec.append((f.name, hints(schema.GainSet)[f.name], {} if key in required else _default(f)))
     name = f"{controller.capitalize()}Gains"
     made = _make(name, functools.partial(schema.GainSet, controller), spec, keys, required, {},
-                f"Gain set of the {controller} controller (see GainSet).")
+                f"Gain set of the {controller} controller (Table 1).\n\n"
+                + (schema.GainSet.__doc__ or "").split("\n\n", 1)[-1])
     typing.get_args(made)[0].__fileref__ = True
     return Annotated[made, FileRef("gain set")]
 
@@ -199,3 +200,51 @@ def model_file_class() -> Any:
 def model_file_keys() -> tuple[str, ...]:
     """Keys a model file may hold besides a1, a2, b."""
     return tuple(model_file_class().__keys__)
+
+
+#: Where ``piezoctl schema`` says the schema lives, for editors that fetch it by URL.
+SCHEMA_ID = "https://piezoctl.invalid/schema/config.json"
+
+
+def json_schema() -> dict:
+    """The JSON Schema (draft 2020-12) of a config file, generated from the declarations.
+
+    Every section refuses unknown keys (``additionalProperties: false``), so a
+    YAML language server fed it reports a misspelt key, completes keys and
+    shows each field's bounds.
+    """
+    schema_ = adapter().json_schema(mode="validation")
+    for definition in [schema_, *schema_.get("$defs", {}).values()]:
+        _describe(definition)
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema_,
+            "title": "piezoctl config",
+            "description": "An experiment config of piezoctl (see configs/paper.yaml); every key is optional."}
+
+
+def _attributes(doc: str) -> dict[str, str]:
+    """``name -> description`` from a numpydoc ``Attributes`` section (``a, b : float`` names both)."""
+    import re
+
+    out: dict[str, str] = {}
+    body = doc.split("Attributes\n----------\n", 1)[-1] if "Attributes\n" in doc else ""
+    for block in re.split(r"\n(?=\S)", body):
+        head, _, text = block.partition("\n")
+        names = head.split(" : ")[0]
+        text = " ".join(text.split())
+        for name in names.split(","):
+            if name.strip():
+                out[name.strip()] = (head.split(" : ")[1] + ": " if " : " in head else "") + text
+    return out
+
+
+def _describe(definition: dict) -> None:
+    """Give each property its line of the class docstring; keep the class's first paragraph."""
+    doc = definition.get("description", "")
+    if not doc:
+        return
+    attrs = _attributes(doc)
+    definition["description"] = doc.split("\n\n", 1)[0]
+    for key, prop in definition.get("properties", {}).items():
+        name = "lam" if key == "lambda" else key
+        if name in attrs and "description" not in prop:
+            prop["description"] = attrs[name]
