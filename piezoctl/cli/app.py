@@ -9,20 +9,65 @@ never a traceback.
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Sequence
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+from typer.core import TyperGroup
+
+try:  # recent typer carries its own copy of click, whose exceptions are the ones raised
+    from typer._click import exceptions as click
+except ImportError:  # pragma: no cover - typer on the real click
+    from click import exceptions as click  # type: ignore[no-redef]
 
 from piezoctl import __version__
 from piezoctl.errors import PiezoctlError
 
+#: Exit code of every user error: a bad option value, a bad config, a missing file.
+USAGE_EXIT = 2
+
+
+class OneLineErrors(TyperGroup):
+    """The command group, printing every usage error as one ``error: ...`` line on stderr, exit 2.
+
+    Click reports a bad option value with its usage block and a hint on three
+    lines; piezoctl's own errors are one line.  Both now read the same, in a
+    terminal, a log or CI (``-h`` still prints the usage).
+    """
+
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True, windows_expand_args: bool = True,
+             **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except click.NoArgsIsHelpError as exc:
+            exc.show()  # `piezoctl` alone: the help, as before
+            sys.exit(exc.exit_code)
+        except click.UsageError as exc:
+            where = f" (see '{exc.ctx.command_path} -h')" if exc.ctx is not None else ""
+            typer.echo(f"error: {' '.join(exc.format_message().split())}{where}", err=True)
+            sys.exit(USAGE_EXIT)
+        except click.ClickException as exc:
+            typer.echo(f"error: {' '.join(exc.format_message().split())}", err=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            typer.echo("error: aborted", err=True)
+            sys.exit(130)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
     name="piezoctl",
+    cls=OneLineErrors,
     help="Experiment runner for observer-based repetitive-learning control of piezo nanopositioning stages.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish, PowerShell
+    context_settings={"help_option_names": ["-h", "--help"]},
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # plain one-line usage errors, also in logs and CI
 )

@@ -1,12 +1,12 @@
 """The vocabulary config fields are declared in: numbers with bounds, integers, choices, pairs.
 
-Each helper returns an ``Annotated`` type that carries, in one place, what a
+Each helper returns a :class:`Rule`, ``Annotated`` metadata that carries, in one place, what a
 YAML value must be: pydantic validates with it, the JSON Schema of
 ``piezoctl schema`` is generated from it, and a refused value is reported
 with what it allows.  A field is then declared once, in
 :mod:`piezoctl.config.schema`::
 
-    dt_s: number(ge=1e-6, le=0.01) = 1.0e-4
+    dt_s: Annotated[float, number(ge=1e-6, le=0.01)] = 1.0e-4
 
 Every refusal is a :class:`pydantic_core.PydanticCustomError` whose context
 holds ``problem`` (``'must be > 0'``) and ``allowed`` (``'0 < {name}'``, where
@@ -122,6 +122,25 @@ class Bounds:
         return js
 
 
+@dataclass(frozen=True)
+class Rule:
+    """``Annotated`` metadata that validates a field as ``annotated`` (the rule built by a helper below).
+
+    Declared as ``dt_s: Annotated[float, number(ge=1e-6, le=0.01)] = 1.0e-4``, so that the
+    field's static type stays ``float`` for mypy and readers, and pydantic sees the rule.
+    """
+
+    annotated: Any
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        return handler.generate_schema(self.annotated)
+
+
+def _tuple_of(*items: Any) -> Any:
+    """``tuple[items...]`` built at run time (item types are rules, not static types)."""
+    return tuple.__class_getitem__(items)
+
+
 def _finite(value: Any, allowed: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         hint = " (write it without quotes)" if isinstance(value, str) and _looks_numeric(value) else ""
@@ -159,20 +178,20 @@ def _nullable(convert):
 
 
 def number(*, gt: float | None = None, ge: float | None = None, lt: float | None = None,
-           le: float | None = None, null: bool = False, **field: Any) -> Any:
-    """A finite float within the bounds (``null``: or YAML null).  ``field``: pydantic ``Field`` options."""
+           le: float | None = None, null: bool = False) -> Rule:
+    """A finite float within the bounds (``null``: or YAML null)."""
     bounds = Bounds(gt, ge, lt, le)
     convert = _nullable(_as_float(bounds)) if null else _as_float(bounds)
     base: Any = float | None if null else float
-    return Annotated[base, BeforeValidator(convert), bounds, Field(**field)]
+    return Rule(Annotated[base, BeforeValidator(convert), bounds])
 
 
-def integer(*, ge: float | None = None, le: float | None = None, null: bool = False, **field: Any) -> Any:
+def integer(*, ge: float | None = None, le: float | None = None, null: bool = False) -> Rule:
     """An integer within the bounds; an integral float (``12.0``, ``1e3``) is accepted."""
     bounds = Bounds(ge=ge, le=le, integer=True)
     convert = _nullable(_as_int(bounds)) if null else _as_int(bounds)
     base: Any = int | None if null else int
-    return Annotated[base, BeforeValidator(convert), bounds, Field(**field)]
+    return Rule(Annotated[base, BeforeValidator(convert), bounds])
 
 
 def _bits_check(value: Any) -> int:
@@ -226,19 +245,19 @@ def suggest(word: Any, choices: Any) -> str:
     return f"; did you mean {close[0]}?" if close else ""
 
 
-def choice(*choices: str, **field: Any) -> Any:
+def choice(*choices: str) -> Rule:
     """One of ``choices`` (a ``Literal``, an ``enum`` in the JSON Schema)."""
     def check(value: Any) -> str:
         if not isinstance(value, str) or value not in choices:
             raise refuse("is not a known choice" + suggest(value, choices), ", ".join(choices))
         return value
-    return Annotated[Literal[choices], BeforeValidator(check), Field(**field)]  # type: ignore[valid-type]
+    return Rule(Annotated[Literal[choices], BeforeValidator(check)])
 
 
-def pair(*, gt: float | None = None, ge: float | None = None, le: float | None = None, **field: Any) -> Any:
+def pair(*, gt: float | None = None, ge: float | None = None, le: float | None = None) -> Rule:
     """A ``[lo, hi]`` list of two finite numbers with lo < hi, each within the bounds."""
     allowed = "a list [lo, hi] of two numbers with lo < hi"
-    element = number(gt=gt, ge=ge, le=le)
+    element = number(gt=gt, ge=ge, le=le).annotated
 
     def shape(value: Any) -> Any:
         if not isinstance(value, (list, tuple)) or len(value) != 2:
@@ -252,7 +271,7 @@ def pair(*, gt: float | None = None, ge: float | None = None, le: float | None =
 
     from pydantic import AfterValidator
 
-    return Annotated[tuple[element, element], BeforeValidator(shape), AfterValidator(order), Field(**field)]
+    return Rule(Annotated[_tuple_of(element, element), BeforeValidator(shape), AfterValidator(order)])
 
 
 @dataclass(frozen=True)
@@ -265,7 +284,7 @@ class ScalarOrList:
         return {"anyOf": [item, {**array, "minItems": 1}]}
 
 
-def numbers(*, gt: float | None = None, ge: float | None = None, le: float | None = None, **field: Any) -> Any:
+def numbers(*, gt: float | None = None, ge: float | None = None, le: float | None = None) -> Rule:
     """A number or a non-empty list of numbers, each within the bounds; read as a tuple."""
     bounds = Bounds(gt, ge, None, le)
 
@@ -276,11 +295,11 @@ def numbers(*, gt: float | None = None, ge: float | None = None, le: float | Non
             return value
         return [value]
 
-    element = number(gt=gt, ge=ge, le=le)
-    return Annotated[tuple[element, ...], BeforeValidator(listed), ScalarOrList(), Field(**field)]
+    element = number(gt=gt, ge=ge, le=le).annotated
+    return Rule(Annotated[_tuple_of(element, ...), BeforeValidator(listed), ScalarOrList()])
 
 
-def choices(*allowed: str, **field: Any) -> Any:
+def choices(*allowed: str) -> Rule:
     """One of ``allowed`` or a list of them (duplicates dropped), read as a tuple."""
     def listed(value: Any) -> Any:
         return value if isinstance(value, (list, tuple)) else [value]
@@ -290,11 +309,11 @@ def choices(*allowed: str, **field: Any) -> Any:
 
     from pydantic import AfterValidator
 
-    return Annotated[tuple[choice(*allowed), ...], BeforeValidator(listed), AfterValidator(unique), ScalarOrList(),
-                     Field(**field)]
+    element = choice(*allowed).annotated
+    return Rule(Annotated[_tuple_of(element, ...), BeforeValidator(listed), AfterValidator(unique), ScalarOrList()])
 
 
-def pattern(regex: str, problem: str, allowed: str, **field: Any) -> Any:
+def pattern(regex: str, problem: str, allowed: str) -> Rule:
     """A string matching ``regex`` (whole), refused with ``problem``; a pattern in the JSON Schema."""
     import re
 
@@ -304,16 +323,16 @@ def pattern(regex: str, problem: str, allowed: str, **field: Any) -> Any:
         if not isinstance(value, str) or not compiled.fullmatch(value):
             raise refuse(problem, allowed)
         return value
-    return Annotated[str, BeforeValidator(check), Field(pattern=f"^(?:{regex})$", **field)]
+    return Rule(Annotated[str, BeforeValidator(check), Field(pattern=f"^(?:{regex})$")])
 
 
-def sweep_values() -> Any:
+def sweep_values() -> Rule:
     """A non-empty list of values (a sweep axis); what each must be is checked when the sweep is planned."""
     def check(value: Any) -> Any:
         if not isinstance(value, (list, tuple)) or not value:
             raise refuse("expected a non-empty list of values", "a list such as [3000, 6000, 12000]")
         return value
-    return Annotated[tuple[Any, ...], BeforeValidator(check), Field(min_length=1)]
+    return Rule(Annotated[tuple[Any, ...], BeforeValidator(check), Field(min_length=1)])
 
 
 @dataclass(frozen=True)

@@ -77,16 +77,35 @@ def _default(f: dataclasses.Field) -> dict[str, Any]:
     return {}
 
 
-def _make(name: str, target: type, spec: list[tuple[str, Any, dict]], keys: dict[str, str],
-          required: tuple[str, ...], children: dict[str, Any], doc: str | None) -> Any:
-    """A frozen input dataclass named ``name`` that converts itself to ``target`` once valid."""
-    cls = dataclasses.make_dataclass(
-        name, [(n, t, dataclasses.field(**d)) for n, t, d in spec], frozen=True, kw_only=True,
-        namespace={"__pydantic_config__": schema.STRICT, "__doc__": doc})
+def _label(cls: Any, keys: dict[str, str], required: tuple[str, ...], children: dict[str, Any],
+           unknown: str) -> None:
+    """What a reader of errors needs to know of an input class."""
     cls.__keys__ = keys  # YAML name -> field name
     cls.__required__ = required
     cls.__children__ = children  # YAML name -> input class of a nested mapping
-    cls.__unknown__ = _UNKNOWN.get(name, "unknown key")
+    cls.__unknown__ = unknown
+
+
+def _field(spec: dict[str, Any]) -> Any:
+    if "default" in spec:
+        return dataclasses.field(default=spec["default"])
+    if "default_factory" in spec:
+        return dataclasses.field(default_factory=spec["default_factory"])
+    return dataclasses.field()
+
+
+def _annotated(*args: Any) -> Any:
+    """``Annotated[args...]`` built at run time."""
+    return Annotated.__class_getitem__(args)  # type: ignore[attr-defined]
+
+
+def _make(name: str, target: Any, spec: list[tuple[str, Any, dict]], keys: dict[str, str],
+          required: tuple[str, ...], children: dict[str, Any], doc: str | None) -> Any:
+    """A frozen input dataclass named ``name`` that converts itself to ``target`` once valid."""
+    cls = dataclasses.make_dataclass(
+        name, [(n, t, _field(d)) for n, t, d in spec], frozen=True, kw_only=True,
+        namespace={"__pydantic_config__": schema.STRICT, "__doc__": doc})
+    _label(cls, keys, required, children, _UNKNOWN.get(name, "unknown key"))
 
     def convert(value: Any) -> Any:
         if not isinstance(value, cls):
@@ -99,11 +118,11 @@ def _make(name: str, target: type, spec: list[tuple[str, Any, dict]], keys: dict
 def _field_type(hint: Any) -> tuple[Any, Any]:
     """The input type of one field and the input class a reader descends into (or None)."""
     base, meta = _meta(hint)
-    if dataclasses.is_dataclass(base):
+    if isinstance(base, type) and dataclasses.is_dataclass(base):
         sub = input_type(base)
         if any(isinstance(m, FileRef) for m in meta):
             typing.get_args(sub)[0].__fileref__ = True
-        return (Annotated[(sub, *meta)] if meta else sub), typing.get_args(sub)[0]
+        return (_annotated(sub, *meta) if meta else sub), typing.get_args(sub)[0]
     if typing.get_origin(base) is dict and any(isinstance(m, FileRef) for m in meta):
         sub = gains_type()
         return sub, typing.get_args(sub)[0]
@@ -151,14 +170,11 @@ def gains_type() -> Any:
     """The input of ``gains:``: a mapping of controller names to their gain sets, in file order."""
     spec = [(c, gain_set_type(c) | None, {"default": None}) for c in schema.CONTROLLERS]
     children = {c: typing.get_args(gain_set_type(c))[0] for c in schema.CONTROLLERS}
-    cls = dataclasses.make_dataclass("Gains", [(n, t, dataclasses.field(**d)) for n, t, d in spec],
+    cls = dataclasses.make_dataclass("Gains", [(n, t, _field(d)) for n, t, d in spec],
                                      frozen=True, kw_only=True,
                                      namespace={"__pydantic_config__": schema.STRICT,
                                                 "__doc__": "Gain sets keyed by controller (Table 1)."})
-    cls.__keys__ = {c: c for c in schema.CONTROLLERS}
-    cls.__required__ = ()
-    cls.__children__ = children
-    cls.__unknown__ = "unknown controller"
+    _label(cls, {c: c for c in schema.CONTROLLERS}, (), children, "unknown controller")
 
     def in_file_order(value: Any, handler: Any) -> Any:
         if isinstance(value, dict) and not value:

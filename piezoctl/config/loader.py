@@ -139,8 +139,6 @@ def load_config_text(text: str, source: str = "<string>",
         With one line per problem found, including a run that would allocate
         more than :func:`piezoctl.config.budget.max_run_bytes`.
     """
-    from pydantic import ValidationError
-
     root = compose(text, source)
     if root is None:
         raise ConfigError(f"{source}:1: file is empty; allowed: a mapping with keys " + ", ".join(_keys(Config)))
@@ -233,7 +231,6 @@ class Referrer:
     def read(self, holder: dict, path: tuple, what: str) -> str | None:
         """Read the file ``holder[key]`` names into ``holder[key]`` (deleted after a problem)."""
         key = path[-1]
-        rel = holder[key]
         name = self._read(holder, path, what)
         if name is None:
             del holder[key]
@@ -336,7 +333,9 @@ def _resolve_data_paths(data: Any, base_dir: Path, lines: Lines, found: Problems
         return
     for section, key, keep in (("reference", "file", ()), ("calibration", "feedforward", FEEDFORWARD_CHOICES)):
         holder = data.get(section)
-        value = holder.get(key) if isinstance(holder, dict) else None
+        if not isinstance(holder, dict):
+            continue
+        value = holder.get(key)
         if not isinstance(value, str) or value in keep or not value:
             continue
         path = (section, key)

@@ -86,9 +86,9 @@ class ModelParams:
 
     __pydantic_config__ = STRICT
 
-    a1: Annotated[number(ge=0.0, le=1.0e7), Required()] = 1.65e3
-    a2: Annotated[number(ge=1.0, le=1.0e12), Required()] = 5.19e5
-    b: Annotated[number(ge=1.0e-6, le=1.0e15), Required()] = 5.53e5
+    a1: Annotated[float, number(ge=0.0, le=1.0e7), Required()] = 1.65e3
+    a2: Annotated[float, number(ge=1.0, le=1.0e12), Required()] = 5.19e5
+    b: Annotated[float, number(ge=1.0e-6, le=1.0e15), Required()] = 5.53e5
     source: str | None = field(default=None, metadata={"provenance": True})
 
     @property
@@ -107,22 +107,22 @@ class ModelFileInfo:
 
     __pydantic_config__ = STRICT
 
-    a1_se: number(ge=0.0) = 0.0
-    a2_se: number(ge=0.0) = 0.0
-    b_se: number(ge=0.0) = 0.0
-    delay_s: number(ge=0.0, le=1.0) = 0.0
-    delay_se_s: number(ge=0.0) = 0.0
-    order: integer(ge=1, le=12) = 2
-    zeros: integer(ge=0, le=11) = 0
-    num: numbers() = (0.0,)
-    den: numbers() = (0.0,)
-    num_se: numbers() = (0.0,)
-    den_se: numbers() = (0.0,)
-    fit_percent: number(le=100.0) = 0.0
-    frf_fit_percent: number(le=100.0) = 0.0
-    worst_coherence: number(ge=0.0, le=1.0) = 0.0
-    band_hz: pair(ge=0.0, le=1.0e6) = (1.0, 2.0)
-    dt_s: number(gt=0.0, le=1.0) = 1.0e-4
+    a1_se: Annotated[float, number(ge=0.0)] = 0.0
+    a2_se: Annotated[float, number(ge=0.0)] = 0.0
+    b_se: Annotated[float, number(ge=0.0)] = 0.0
+    delay_s: Annotated[float, number(ge=0.0, le=1.0)] = 0.0
+    delay_se_s: Annotated[float, number(ge=0.0)] = 0.0
+    order: Annotated[int, integer(ge=1, le=12)] = 2
+    zeros: Annotated[int, integer(ge=0, le=11)] = 0
+    num: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    den: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    num_se: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    den_se: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    fit_percent: Annotated[float, number(le=100.0)] = 0.0
+    frf_fit_percent: Annotated[float, number(le=100.0)] = 0.0
+    worst_coherence: Annotated[float, number(ge=0.0, le=1.0)] = 0.0
+    band_hz: Annotated[tuple[float, float], pair(ge=0.0, le=1.0e6)] = (1.0, 2.0)
+    dt_s: Annotated[float, number(gt=0.0, le=1.0)] = 1.0e-4
     data: Any = None
     device: Any = None
     identified_utc: Any = None
@@ -181,20 +181,20 @@ class GainSet:
     __pydantic_config__ = STRICT
 
     controller: str
-    lam: Annotated[number(**_GAIN, alias="lambda"), Uses(_LAWS, required=_LAWS)] = 0.0
-    alpha: Annotated[number(**_GAIN), Uses(_LAWS, required=_LAWS)] = 0.0
-    k1: Annotated[number(**_GAIN), Uses(("observer", "proposed"), required=("observer", "proposed"))] = 0.0
-    kp: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("proposed", "pid"), required=("proposed",))] = 0.0
-    kq: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("proposed",), required=("proposed",))] = 0.0
-    rho: Annotated[number(**_GAIN), Uses(("proposed",))] = 1.0e5
-    learning_law: Annotated[choice(*LEARNING_LAWS), Uses(("proposed",))] = "continuous"
-    q_filter_hz: Annotated[number(ge=0.0, le=1.0e6), Uses(("proposed",))] = 0.0
-    ki: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
-    kd: Annotated[number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
-    tau_c_s: Annotated[number(gt=0.0, le=10.0), Uses(("pid",))] = 1.0e-3
-    d_filter_ratio: Annotated[number(gt=0.0, le=1.0e6), Uses(("pid",))] = 10.0
-    notch_hz: Annotated[number(ge=0.0, le=1.0e6), Uses(("pid",))] = 0.0
-    notch_q: Annotated[number(gt=0.0, le=1.0e6), Uses(("pid",))] = 1.0
+    lam: Annotated[float, number(**_GAIN), Field(alias="lambda"), Uses(_LAWS, required=_LAWS)] = 0.0
+    alpha: Annotated[float, number(**_GAIN), Uses(_LAWS, required=_LAWS)] = 0.0
+    k1: Annotated[float, number(**_GAIN), Uses(("observer", "proposed"), required=("observer", "proposed"))] = 0.0
+    kp: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("proposed", "pid"), required=("proposed",))] = 0.0
+    kq: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("proposed",), required=("proposed",))] = 0.0
+    rho: Annotated[float, number(**_GAIN), Uses(("proposed",))] = 1.0e5
+    learning_law: Annotated[str, choice(*LEARNING_LAWS), Uses(("proposed",))] = "continuous"
+    q_filter_hz: Annotated[float, number(ge=0.0, le=1.0e6), Uses(("proposed",))] = 0.0
+    ki: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
+    kd: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
+    tau_c_s: Annotated[float, number(gt=0.0, le=10.0), Uses(("pid",))] = 1.0e-3
+    d_filter_ratio: Annotated[float, number(gt=0.0, le=1.0e6), Uses(("pid",))] = 10.0
+    notch_hz: Annotated[float, number(ge=0.0, le=1.0e6), Uses(("pid",))] = 0.0
+    notch_q: Annotated[float, number(gt=0.0, le=1.0e6), Uses(("pid",))] = 1.0
     source: str | None = field(default=None, metadata={"provenance": True})
 
 
@@ -243,12 +243,12 @@ class ReferenceConfig:
 
     __pydantic_config__ = STRICT
 
-    shape: choice(*REFERENCE_SHAPES) = "sine"
-    trip_um: number(gt=0.0, le=UM_MAX) = 90.0
-    offset_um: number(ge=-UM_MAX, le=UM_MAX) = 0.0
-    omega_rad_s: numbers(gt=0.0, le=OMEGA_MAX) = (10.0, 30.0, 50.0)
-    duration_s: number(gt=0.0, le=DURATION_MAX_S) = 5.0
-    smoothing_frac: number(gt=0.0, le=1.0) = 0.05
+    shape: Annotated[str, choice(*REFERENCE_SHAPES)] = "sine"
+    trip_um: Annotated[float, number(gt=0.0, le=UM_MAX)] = 90.0
+    offset_um: Annotated[float, number(ge=-UM_MAX, le=UM_MAX)] = 0.0
+    omega_rad_s: Annotated[tuple[float, ...], numbers(gt=0.0, le=OMEGA_MAX)] = (10.0, 30.0, 50.0)
+    duration_s: Annotated[float, number(gt=0.0, le=DURATION_MAX_S)] = 5.0
+    smoothing_frac: Annotated[float, number(gt=0.0, le=1.0)] = 0.05
     file: Annotated[String | None, Field(json_schema_extra={"format": "path"})] = None
 
 
@@ -258,9 +258,9 @@ class DriftConfig:
 
     __pydantic_config__ = STRICT
 
-    offset: number(ge=-1.0e9, le=1.0e9) = 1.0e5
-    amplitude: number(ge=-1.0e9, le=1.0e9) = 3.0e3
-    omega_rad_s: number(ge=0.0, le=OMEGA_MAX) = 1.0e-3
+    offset: Annotated[float, number(ge=-1.0e9, le=1.0e9)] = 1.0e5
+    amplitude: Annotated[float, number(ge=-1.0e9, le=1.0e9)] = 3.0e3
+    omega_rad_s: Annotated[float, number(ge=0.0, le=OMEGA_MAX)] = 1.0e-3
 
 
 @dataclass(frozen=True)
@@ -287,10 +287,10 @@ class HysteresisConfig:
 
     __pydantic_config__ = STRICT
 
-    operators: integer(ge=1, le=200) = 12
-    loop_width_frac: number(ge=0.0, lt=0.5) = 0.13
-    max_threshold_frac: number(gt=0.0, lt=1.0) = 0.9
-    design_trip_um: number(gt=0.0, le=UM_MAX) = 90.0
+    operators: Annotated[int, integer(ge=1, le=200)] = 12
+    loop_width_frac: Annotated[float, number(ge=0.0, lt=0.5)] = 0.13
+    max_threshold_frac: Annotated[float, number(gt=0.0, lt=1.0)] = 0.9
+    design_trip_um: Annotated[float, number(gt=0.0, le=UM_MAX)] = 90.0
 
 
 _VOLTS = {"ge": -VOLTS_MAX, "le": VOLTS_MAX}
@@ -327,14 +327,14 @@ class StageConfig:
     model: Annotated[ModelParams, FileRef("model")] = field(default_factory=lambda: ModelParams(a1=650.0))
     drift: DriftConfig = field(default_factory=DriftConfig)
     hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
-    noise_v: number(ge=0.0, le=1.0) = 1.0e-3
-    seed: integer(ge=0, le=2**63 - 1) = 0
+    noise_v: Annotated[float, number(ge=0.0, le=1.0)] = 1.0e-3
+    seed: Annotated[int, integer(ge=0, le=2**63 - 1)] = 0
     adc_bits: Bits = 16
-    adc_range_v: pair(**_VOLTS) = (-10.0, 10.0)
+    adc_range_v: Annotated[tuple[float, float], pair(**_VOLTS)] = (-10.0, 10.0)
     dac_bits: Bits = 16
-    dac_range_v: pair(**_VOLTS) = (-10.0, 10.0)
-    amplifier_input_v: pair(**_VOLTS) = AMPLIFIER_INPUT_V
-    travel_um: pair(ge=-UM_MAX, le=UM_MAX) = (0.0, 100.0)
+    dac_range_v: Annotated[tuple[float, float], pair(**_VOLTS)] = (-10.0, 10.0)
+    amplifier_input_v: Annotated[tuple[float, float], pair(**_VOLTS)] = AMPLIFIER_INPUT_V
+    travel_um: Annotated[tuple[float, float], pair(ge=-UM_MAX, le=UM_MAX)] = (0.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -362,10 +362,10 @@ class CalibrationConfig:
 
     __pydantic_config__ = STRICT
 
-    omega_rad_s: number(ge=1.0e-2, le=1.0e3) = 1.0
-    periods: integer(ge=2, le=1000) = 2
+    omega_rad_s: Annotated[float, number(ge=1.0e-2, le=1.0e3)] = 1.0
+    periods: Annotated[int, integer(ge=2, le=1000)] = 2
     include_drift: Boolean = False
-    tolerance_um: number(gt=0.0, le=100.0) = 0.05
+    tolerance_um: Annotated[float, number(gt=0.0, le=100.0)] = 0.05
     feedforward: Annotated[OffString, Field(json_schema_extra={"examples": ["calibrated", "off", "hysteresis.h5"]})] = (
         "calibrated")
 
@@ -458,45 +458,45 @@ class DeviceConfig:
 
     __pydantic_config__ = STRICT
 
-    ai_subdevice: integer(**_INDEX) = 0
-    ai_channel: integer(**_INDEX) = 0
-    ai_range: integer(**_INDEX) = 0
-    ai_range_v: pair(**_VOLTS) = (-10.0, 10.0)
-    ai_bits: integer(ge=8, le=24) = 16
-    ao_subdevice: integer(**_INDEX) = 1
-    ao_channel: integer(**_INDEX) = 0
-    ao_range: integer(**_INDEX) = 0
-    ao_range_v: pair(**_VOLTS) = (-10.0, 10.0)
-    ao_bits: integer(ge=8, le=24) = 16
-    aref: choice(*DEVICE_AREFS) = "ground"
-    sensor_um_per_v: number(gt=0.0, le=1.0e4) = UM_PER_V
-    sensor_offset_v: number(**_VOLTS) = 0.0
-    amplifier_gain: number(gt=0.0, le=1.0e3) = 10.0
-    amplifier_input_v: pair(**_VOLTS) = AMPLIFIER_INPUT_V
-    amplifier_output_v: pair(**_VOLTS) = (-30.0, 130.0)
-    envelope_v: pair(**_VOLTS) = (-2.0, 10.0)
-    safe_v: number(**_VOLTS) = 0.0
-    slew_v_per_s: number(gt=0.0, le=1.0e8) = 1.0e4
-    ramp_v_per_s: number(gt=0.0, le=1.0e8) = 100.0
-    settle_s: number(ge=0.0, le=60.0) = 0.02
-    travel_margin_um: number(ge=0.0, le=UM_MAX) = 0.0
-    following_error_um: number(gt=0.0, le=UM_MAX) = 10.0
-    following_error_s: number(ge=0.0, le=60.0) = 0.01
-    saturation_s: number(ge=0.0, le=60.0) = 0.05
-    stuck_samples: integer(ge=2, le=10**9) = 500
-    stuck_du_v: number(gt=0.0, le=VOLTS_MAX) = 0.5
-    read_timeout_s: number(gt=0.0, le=60.0) = 0.01
-    overrun_budget: integer(ge=0, le=10**9) = 0
-    grace_s: number(ge=0.0, le=60.0) = 0.05
+    ai_subdevice: Annotated[int, integer(**_INDEX)] = 0
+    ai_channel: Annotated[int, integer(**_INDEX)] = 0
+    ai_range: Annotated[int, integer(**_INDEX)] = 0
+    ai_range_v: Annotated[tuple[float, float], pair(**_VOLTS)] = (-10.0, 10.0)
+    ai_bits: Annotated[int, integer(ge=8, le=24)] = 16
+    ao_subdevice: Annotated[int, integer(**_INDEX)] = 1
+    ao_channel: Annotated[int, integer(**_INDEX)] = 0
+    ao_range: Annotated[int, integer(**_INDEX)] = 0
+    ao_range_v: Annotated[tuple[float, float], pair(**_VOLTS)] = (-10.0, 10.0)
+    ao_bits: Annotated[int, integer(ge=8, le=24)] = 16
+    aref: Annotated[str, choice(*DEVICE_AREFS)] = "ground"
+    sensor_um_per_v: Annotated[float, number(gt=0.0, le=1.0e4)] = UM_PER_V
+    sensor_offset_v: Annotated[float, number(**_VOLTS)] = 0.0
+    amplifier_gain: Annotated[float, number(gt=0.0, le=1.0e3)] = 10.0
+    amplifier_input_v: Annotated[tuple[float, float], pair(**_VOLTS)] = AMPLIFIER_INPUT_V
+    amplifier_output_v: Annotated[tuple[float, float], pair(**_VOLTS)] = (-30.0, 130.0)
+    envelope_v: Annotated[tuple[float, float], pair(**_VOLTS)] = (-2.0, 10.0)
+    safe_v: Annotated[float, number(**_VOLTS)] = 0.0
+    slew_v_per_s: Annotated[float, number(gt=0.0, le=1.0e8)] = 1.0e4
+    ramp_v_per_s: Annotated[float, number(gt=0.0, le=1.0e8)] = 100.0
+    settle_s: Annotated[float, number(ge=0.0, le=60.0)] = 0.02
+    travel_margin_um: Annotated[float, number(ge=0.0, le=UM_MAX)] = 0.0
+    following_error_um: Annotated[float, number(gt=0.0, le=UM_MAX)] = 10.0
+    following_error_s: Annotated[float, number(ge=0.0, le=60.0)] = 0.01
+    saturation_s: Annotated[float, number(ge=0.0, le=60.0)] = 0.05
+    stuck_samples: Annotated[int, integer(ge=2, le=10**9)] = 500
+    stuck_du_v: Annotated[float, number(gt=0.0, le=VOLTS_MAX)] = 0.5
+    read_timeout_s: Annotated[float, number(gt=0.0, le=60.0)] = 0.01
+    overrun_budget: Annotated[int, integer(ge=0, le=10**9)] = 0
+    grace_s: Annotated[float, number(ge=0.0, le=60.0)] = 0.05
     pace: Boolean = True
-    latency_samples: integer(ge=0, le=100) = 1
+    latency_samples: Annotated[int, integer(ge=0, le=100)] = 1
     realtime: Boolean = True
-    rt_priority: integer(ge=1, le=99) = 80
-    cpu: integer(ge=-1, le=4096) = -1
+    rt_priority: Annotated[int, integer(ge=1, le=99)] = 80
+    cpu: Annotated[int, integer(ge=-1, le=4096)] = -1
     fault_latch: String = ""
-    max_stall_ms: number(ge=0.0, le=1.0e4, null=True) = None
-    max_consecutive_missed: integer(ge=0, le=10**9, null=True) = None
-    max_missed_fraction: number(ge=0.0, le=1.0, null=True) = None
+    max_stall_ms: Annotated[float | None, number(ge=0.0, le=1.0e4, null=True)] = None
+    max_consecutive_missed: Annotated[int | None, integer(ge=0, le=10**9, null=True)] = None
+    max_missed_fraction: Annotated[float | None, number(ge=0.0, le=1.0, null=True)] = None
 
 
 @dataclass(frozen=True)
@@ -543,26 +543,26 @@ class IdentificationConfig:
 
     __pydantic_config__ = STRICT
 
-    amplitude_v: number(gt=0.0, le=VOLTS_MAX) = 0.1
-    offset_v: number(**_VOLTS) = 4.0
-    band_hz: pair(gt=0.0, le=1.0e6) = (1.0, 2000.0)
-    duration_s: number(gt=0.0, le=DURATION_MAX_S) = 20.0
-    settle_s: number(ge=0.0, le=60.0) = 0.5
-    segment_s: number(ge=0.0, le=DURATION_MAX_S) = 0.0
-    order: integer(ge=1, le=12) = 2
-    zeros: integer(ge=0, le=11) = 0
-    delay_s: number(ge=0.0, le=1.0) = 0.0
+    amplitude_v: Annotated[float, number(gt=0.0, le=VOLTS_MAX)] = 0.1
+    offset_v: Annotated[float, number(**_VOLTS)] = 4.0
+    band_hz: Annotated[tuple[float, float], pair(gt=0.0, le=1.0e6)] = (1.0, 2000.0)
+    duration_s: Annotated[float, number(gt=0.0, le=DURATION_MAX_S)] = 20.0
+    settle_s: Annotated[float, number(ge=0.0, le=60.0)] = 0.5
+    segment_s: Annotated[float, number(ge=0.0, le=DURATION_MAX_S)] = 0.0
+    order: Annotated[int, integer(ge=1, le=12)] = 2
+    zeros: Annotated[int, integer(ge=0, le=11)] = 0
+    delay_s: Annotated[float, number(ge=0.0, le=1.0)] = 0.0
     fit_delay: Boolean = False
-    min_coherence: number(ge=0.0, lt=1.0) = 0.5
-    min_coverage: number(gt=0.0, le=1.0) = 0.5
+    min_coherence: Annotated[float, number(ge=0.0, lt=1.0)] = 0.5
+    min_coverage: Annotated[float, number(gt=0.0, le=1.0)] = 0.5
 
 
-_SWEEP_PATH = pattern(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)+", "is not a dotted config path",
-                      "a path such as proposed.kp or stage.noise_v")
-_EXECUTOR = pattern("|".join(COMPARE_EXECUTORS) + r"|(tcp|tls)://\S+", "is not a known executor",
-                    ", ".join(COMPARE_EXECUTORS) + " or tcp://HOST:PORT")
-_TRACES = pattern(r"auto|all|none|first:\d+", "is not a traces policy",
-                  "auto, all, none or first:N (N >= 0 an integer)")
+_SWEEP_PATH = Annotated[str, pattern(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)+", "is not a dotted config path",
+                      "a path such as proposed.kp or stage.noise_v")]
+_EXECUTOR = Annotated[str, pattern("|".join(COMPARE_EXECUTORS) + r"|(tcp|tls)://\S+", "is not a known executor",
+                    ", ".join(COMPARE_EXECUTORS) + " or tcp://HOST:PORT")]
+_TRACES = Annotated[str, pattern(r"auto|all|none|first:\d+", "is not a traces policy",
+                                 "auto, all, none or first:N (N >= 0 an integer)")]
 
 
 @dataclass(frozen=True)
@@ -595,13 +595,14 @@ class CompareConfig:
 
     __pydantic_config__ = STRICT
 
-    controllers: choices(*CONTROLLERS) = ()
-    sweep: dict[_SWEEP_PATH, sweep_values()] = field(default_factory=dict)
+    controllers: Annotated[tuple[str, ...], choices(*CONTROLLERS)] = ()
+    sweep: dict[_SWEEP_PATH, Annotated[tuple[Any, ...], sweep_values()]] = field(default_factory=dict)
     executor: _EXECUTOR = "processes"
-    workers: integer(ge=0, le=1024) = 0
-    thresholds: dict[choice(*CONTROLLERS), number(gt=0.0, le=UM_MAX)] = field(default_factory=dict)
+    workers: Annotated[int, integer(ge=0, le=1024)] = 0
+    thresholds: dict[Annotated[str, choice(*CONTROLLERS)], Annotated[float, number(gt=0.0, le=UM_MAX)]] = field(
+        default_factory=dict)
     traces: _TRACES = "auto"
-    saturation_frac: number(gt=0.0, le=1.0) = 0.05
+    saturation_frac: Annotated[float, number(gt=0.0, le=1.0)] = 0.05
 
 
 @dataclass(frozen=True)
@@ -626,7 +627,7 @@ class Config:
 
     __pydantic_config__ = STRICT
 
-    dt_s: number(ge=1.0e-6, le=1.0e-2) = 1.0e-4
+    dt_s: Annotated[float, number(ge=1.0e-6, le=1.0e-2)] = 1.0e-4
     model: Annotated[ModelParams, FileRef("model")] = field(default_factory=ModelParams)
     gains: Annotated[dict[str, GainSet], FileRef("gain set")] = field(default_factory=default_gains)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)

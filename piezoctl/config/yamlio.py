@@ -20,6 +20,7 @@ alias bomb is refused in milliseconds and never built.
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,7 +65,7 @@ class _DepthLoader(NumberLoader):
 
     _depth = 0
 
-    def compose_node(self, parent, index):  # type: ignore[no-untyped-def]
+    def compose_node(self, parent, index):
         self._depth += 1
         try:
             if self._depth > MAX_DEPTH + 1:
@@ -74,7 +75,7 @@ class _DepthLoader(NumberLoader):
             self._depth -= 1
 
 
-def read_text(path: str | Path) -> str:
+def read_text(path: str | os.PathLike) -> str:
     """Read a config file as UTF-8 text, refusing one over :data:`MAX_BYTES` unread.
 
     Raises
@@ -247,8 +248,9 @@ class _Builder:
         try:
             self._loader.flatten_mapping(node)
         except yaml.YAMLError as exc:
+            what = getattr(exc, "problem", exc)
             self.problems.append(Found(self.source, line_of(node), path,
-                                       f"{dotted(path)}: bad merge: {getattr(exc, 'problem', exc)}; allowed: plain mappings"))
+                                       f"{dotted(path)}: bad merge: {what}; allowed: plain mappings"))
             return False, None
         out: dict[str, Any] = {}
         given: set[str] = set()  # keys written in this mapping (a merged one may be overridden)

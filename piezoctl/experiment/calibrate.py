@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import lfilter
 
+from piezoctl import __version__
 from piezoctl.config.schema import Config
 from piezoctl.devices.base import Device
 from piezoctl.devices.sim import make_sim
@@ -225,6 +225,7 @@ def validate(cfg: Config, result: CalibrationResult) -> float:
 def calibration_key(cfg: Config) -> str:
     """Hash of everything a calibration depends on (16 hex digits)."""
     relevant = {
+        "piezoctl_version": __version__,  # a new release may calibrate differently
         "dt_s": cfg.dt_s,
         "model": [cfg.model.a1, cfg.model.a2, cfg.model.b],
         "reference": [cfg.reference.shape, cfg.reference.offset_um, cfg.reference.trip_um,
@@ -247,10 +248,9 @@ def _file_digest(path: str | None) -> str | None:
 
 def default_cache_dir() -> Path:
     """``$PIEZOCTL_CACHE_DIR``, else ``$XDG_CACHE_HOME/piezoctl``, else ``~/.cache/piezoctl``."""
-    if os.environ.get("PIEZOCTL_CACHE_DIR"):
-        return Path(os.environ["PIEZOCTL_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "piezoctl"
+    from piezoctl.paths import cache_dir
+
+    return cache_dir()
 
 
 def hysteresis_file_for(cfg: Config, hysteresis_file: Path | None = None,

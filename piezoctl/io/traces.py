@@ -43,8 +43,11 @@ def _attr(value):
 
 
 def stamp_provenance(f: h5py.File, **attrs) -> None:
-    """Root attributes every piezoctl HDF5 file carries: version, creation time, and ``attrs``."""
+    """Root attributes every piezoctl HDF5 file carries: version, commit, creation time, and ``attrs``."""
+    from piezoctl.paths import git_commit
+
     f.attrs["piezoctl_version"] = __version__
+    f.attrs["piezoctl_commit"] = git_commit() or ""  # empty: not run from a git checkout
     f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     for k, v in attrs.items():
         f.attrs[k] = _attr(v)
