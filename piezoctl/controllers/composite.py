@@ -36,8 +36,10 @@ from piezoctl.controllers.law import (
     composite_step,
     memory_length,
 )
+from piezoctl.controllers.protocol import KERNEL_COMPOSITE, Controller
 from piezoctl.errors import ConfigError
 from piezoctl.models.static import StaticHysteresis
+from piezoctl.units import AMPLIFIER_INPUT_V
 
 
 class CompositeController:
@@ -71,7 +73,7 @@ class CompositeController:
     """
 
     kernel = staticmethod(composite_step)
-    kernel_id = 0  # piezoctl.sim.loop.KERNEL_COMPOSITE
+    kernel_id = KERNEL_COMPOSITE
 
     def __init__(
         self,
@@ -113,13 +115,13 @@ class CompositeController:
         p[N_CTRL_PARAMS:] = taps
         self.params = p
         self.table = np.ascontiguousarray(ff.h1_v, dtype=float)
-        self.part_names = {
+        self.part_names: tuple[str, ...] = {
             "emk": ("u1", "u2"),
             "observer": ("u1", "u2", "d_hat"),
             "proposed": ("u1", "u2", "u3", "d_hat", "f_hat"),
         }[self.name]
         self.parts = np.zeros(len(PARTS))
-        self.probe_indices = (S_XPREV,) if self.name == "emk" else (S_XPREV, S_Z)
+        self.probe_indices: tuple[int, ...] = (S_XPREV,) if self.name == "emk" else (S_XPREV, S_Z)
         self.reset()
 
     def set_steady(self) -> None:
@@ -189,8 +191,8 @@ def make_controller(
     dt_s: float,
     period_s: float,
     feedforward: StaticHysteresis | None = None,
-    u_limits_v: tuple[float, float] = (-2.0, 12.0),
-):
+    u_limits_v: tuple[float, float] = AMPLIFIER_INPUT_V,
+) -> Controller:
     """Build the controller named by ``gains.controller``.
 
     ``u_limits_v`` (V) is the envelope the PID's anti-windup respects; the

@@ -94,38 +94,39 @@ def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     alpha, lam, k1, kq, kp = p[C_ALPHA], p[C_LAM], p[C_K1], p[C_KQ], p[C_KP]
     dt, nper, kappa = p[C_DT], p[C_N], p[C_KAPPA]
     k = int(s[S_K])
-    dx = 0.0 if k == 0 else (x - s[S_XPREV]) / dt
-    e = x - xd
-    r = dx - dxd + alpha * e
-    d_hat = s[S_Z] + k1 * r
+    dx = 0.0 if k == 0 else (x - s[S_XPREV]) / dt  # eq 9's δx, as a backward difference (causal)
+    e = x - xd  # eq 10
+    r = dx - dxd + alpha * e  # eq 14 with eq 11: r = δe + α e
+    d_hat = s[S_Z] + k1 * r  # eq 22
+    # The model-based terms shared by eq 17, 19 and 23: a1 δx + a2 x - α δx + α δx_d + δ²x_d.
     base = a1 * dx + a2 * x - alpha * dx + alpha * dxd + ddxd
-    h_ff = b * kappa * phase_lookup(table, phase)
+    h_ff = b * kappa * phase_lookup(table, phase)  # eq 7: h = b |Ain|/|Aout| H(x, t_k, ω), H of eq 6
 
     f_hat = 0.0
-    if nper > 0.0:
+    if nper > 0.0:  # the learning law of eq 34 (proposed only)
         if k <= nper:
-            f_hat = -kp * (k / nper) * r
+            f_hat = -kp * (k / nper) * r  # eq 34, first case: t_k <= NΔT
         else:
             qm = int(p[C_QM])
             if qm == 0:
-                f_del = delayed(mem, k - nper)
-            else:
+                f_del = delayed(mem, k - nper)  # f̂(x, t_k - NΔT)
+            else:  # Q[f̂](t_k - NΔT): the optional zero-phase Q-filter (not in the paper)
                 f_del = 0.0
                 for j in range(-qm, qm + 1):
                     f_del += p[N_CTRL_PARAMS + qm + j] * delayed(mem, k - nper + j)
             rho = p[C_RHO]
-            if f_del > rho:
+            if f_del > rho:  # eq 35: Sat_ρ
                 f_del = rho
             elif f_del < -rho:
                 f_del = -rho
-            f_hat = f_del - kp * r
+            f_hat = f_del - kp * r  # eq 34, second case: t_k > NΔT
         mem[k % mem.size] = f_hat
 
-    u1 = (base - d_hat - lam * r) / b
-    u2 = -h_ff / b
-    u3 = kq * f_hat / b
-    u = u1 + u2 + u3
-    s[S_Z] += dt * k1 * (base - h_ff - b * u - d_hat)
+    u1 = (base - d_hat - lam * r) / b  # eq 19
+    u2 = -h_ff / b  # eq 20: -|Ain|/|Aout| H
+    u3 = kq * f_hat / b  # eq 21
+    u = u1 + u2 + u3  # eq 18 (= eq 17)
+    s[S_Z] += dt * k1 * (base - h_ff - b * u - d_hat)  # eq 23: z_{k+1} = z_k + ΔT δz_k (forward Euler)
     s[S_XPREV] = x
     s[S_K] = k + 1
     parts[I_U1] = u1

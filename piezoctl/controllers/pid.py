@@ -24,8 +24,10 @@ from numba import njit
 
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.law import I_DHAT, I_FHAT, I_R, I_U1, I_U2, I_U3, PARTS
+from piezoctl.controllers.protocol import KERNEL_PID
 from piezoctl.errors import ConfigError
 from piezoctl.models.static import StaticHysteresis
+from piezoctl.units import AMPLIFIER_INPUT_V
 
 # Parameter vector.
 Q_KP, Q_KI, Q_KD, Q_TF, Q_DT, Q_FF, Q_UMIN, Q_UMAX, Q_B0, Q_B1, Q_B2, Q_A1, Q_A2, Q_NOTCH = range(14)
@@ -112,16 +114,16 @@ class PIDController:
     """
 
     name = "pid"
-    part_names = ("u1", "u2")
+    part_names: tuple[str, ...] = ("u1", "u2")
     kernel = staticmethod(pid_step)
-    kernel_id = 1  # piezoctl.sim.loop.KERNEL_PID
+    kernel_id = KERNEL_PID
 
     def __init__(self, gains: GainSet, model: ModelParams, dt_s: float, period_s: float,
-                 feedforward: StaticHysteresis | None = None, u_limits_v: tuple[float, float] = (-2.0, 12.0)):
+                 feedforward: StaticHysteresis | None = None, u_limits_v: tuple[float, float] = AMPLIFIER_INPUT_V):
         if not gains.tau_c_s > 0:
             raise ConfigError(f"gains.pid.tau_c_s = {gains.tau_c_s} s must be > 0 s")
         rule = imc_gains(model, gains.tau_c_s)
-        kp, ki, kd = (v if v else r for v, r in zip((gains.kp, gains.ki, gains.kd), rule))
+        kp, ki, kd = (v if v else r for v, r in zip((gains.kp, gains.ki, gains.kd), rule, strict=True))
         self.gains, self.model, self.dt_s, self.period_s = gains, model, float(dt_s), float(period_s)
         self.kp, self.ki, self.kd = kp, ki, kd
         p = np.zeros(N_PID_PARAMS)
@@ -142,7 +144,7 @@ class PIDController:
         self.table = np.zeros(1)
         self.parts = np.zeros(len(PARTS))
         #: State entries that are linear dynamic states (for the stability analysis).
-        self.probe_indices = (T_EPREV, T_I, T_D, T_X1, T_X2, T_Y1, T_Y2) if gains.notch_hz else (T_EPREV, T_I, T_D)
+        self.probe_indices: tuple[int, ...] = (T_EPREV, T_I, T_D, T_X1, T_X2, T_Y1, T_Y2) if gains.notch_hz else (T_EPREV, T_I, T_D)
         self.reset()
 
     def reset(self) -> None:

@@ -7,9 +7,11 @@ Signal chain per sample k (positions in sensor volts, 1 V = 10 µm):
 2. the controller computes ``u_k``; the DAC quantises and clips it, the E-505
    input clamps it to its range;
 3. the input passes the Prandtl-Ishlinskii hysteresis Γ;
-4. the second-order dynamics ``x'' + a1 x' + a2 x = b Γ[u] + d(t)`` advance
-   one sample exactly (zero-order hold, matrix exponential), with the thermal
-   drift ``d(t) = d0 + d1 sin(ω_d t)`` held over the sample.
+4. the second-order dynamics ``x'' + a1 x' + a2 x = b Γ[u] + d(t)`` (eq 3,
+   with a0 = 1 of eq 1; b Γ[u] plays b u + h(x, t)) advance one sample exactly
+   (zero-order hold, matrix exponential; eq 8 is the forward-difference form of
+   the same step), with the thermal drift ``d(t) = d0 + d1 sin(ω_d t)`` of
+   eq 60 (d_1(t) of eq 2) held over the sample.
 
 All physics is passed in (:class:`StagePhysics`); :func:`build_stage_physics`
 makes it from a config.  The per-sample kernels are numba functions so that
@@ -154,6 +156,7 @@ def quantize(v, lsb, lo, hi):
 @njit(cache=True, inline="always")
 def stage_measure(p, xv, noise):
     """ADC reading of the position ``xv[0]`` plus ``noise`` (V)."""
+    # The sensor's volts, as eq 4 maps them (1 V = 10 µm).
     return quantize(xv[0] + noise, p[P_ADC_LSB], p[P_ADC_LO], p[P_ADC_HI])
 
 
@@ -170,9 +173,10 @@ def stage_apply(p, xv, play, weights, thresholds, u_cmd, t):
         u = p[P_AMP_LO]
     elif u > p[P_AMP_HI]:
         u = p[P_AMP_HI]
-    g = play_step(p[P_W0], weights, thresholds, play, u)
-    w = p[P_B] * g + p[P_D0] + p[P_D1] * np.sin(p[P_DW] * t)
+    g = play_step(p[P_W0], weights, thresholds, play, u)  # Γ[u]: b Γ[u] = b u + h(x, t) of eq 3
+    w = p[P_B] * g + p[P_D0] + p[P_D1] * np.sin(p[P_DW] * t)  # eq 3's right side; d(t) of eq 60
     x, v = xv[0], xv[1]
+    # eq 3 over one sample, w held: [x, x']_{k+1} = Φ [x, x']_k + Γ w (exact ZOH of eq 3; cf. eq 8).
     xv[0] = p[P_PHI00] * x + p[P_PHI01] * v + p[P_G0] * w
     xv[1] = p[P_PHI10] * x + p[P_PHI11] * v + p[P_G1] * w
     return u

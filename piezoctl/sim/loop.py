@@ -15,11 +15,11 @@ from numba import njit
 
 from piezoctl.controllers.law import composite_step
 from piezoctl.controllers.pid import pid_step
+from piezoctl.controllers.protocol import KERNEL_COMPOSITE, KERNEL_PID  # noqa: F401  (kernel_id values)
 from piezoctl.models.stage import P_DT, stage_apply, stage_measure
 
-#: Controller kernels by ``kernel_id``.  An integer switch, not a function-typed argument:
-#: numba's on-disk cache index cannot hold function types safely across processes.
-KERNEL_COMPOSITE, KERNEL_PID = 0, 1
+# Controller kernels by ``kernel_id`` (defined once, in controllers.protocol).  An integer switch,
+# not a function-typed argument: numba's on-disk cache index cannot hold function types safely.
 
 #: Position magnitude (sensor V) beyond which a run is declared diverged.
 DIVERGED_V = 1.0e3
