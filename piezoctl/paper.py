@@ -16,9 +16,6 @@ report reuses them.
 
 from __future__ import annotations
 
-#: Angular velocities of the paper's comparisons, rad/s.
-PAPER_OMEGAS_RAD_S: tuple[float, ...] = (10.0, 30.0, 50.0)
-
 #: Section 5, simulated MAE in µm: controller -> {ω in rad/s: MAE}.
 SIMULATED_MAE_UM: dict[str, dict[float, float]] = {
     "observer": {10.0: 0.0022, 30.0: 0.0174},

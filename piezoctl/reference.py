@@ -28,7 +28,7 @@ import numpy as np
 
 from piezoctl.config.schema import ReferenceConfig
 from piezoctl.errors import DataError, LimitError
-from piezoctl.units import um_to_v
+from piezoctl.units import UM_PER_V, um_to_v
 
 TWO_PI = 2.0 * np.pi
 
@@ -192,7 +192,7 @@ class PeriodicReference:
 
     def check_travel(self, travel_um: tuple[float, float], margin_um: float = 0.0) -> None:
         """Refuse a reference outside the stage's travel (plus margin), µm."""
-        lo_um, hi_um = 10.0 * self.lo_v, 10.0 * (self.lo_v + self.trip_v)
+        lo_um, hi_um = UM_PER_V * self.lo_v, UM_PER_V * (self.lo_v + self.trip_v)
         if lo_um < travel_um[0] - margin_um or hi_um > travel_um[1] + margin_um:
             raise LimitError(
                 f"reference spans {lo_um:.2f}..{hi_um:.2f} µm, outside stage travel "

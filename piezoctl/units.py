@@ -21,8 +21,3 @@ AMPLIFIER_INPUT_V: tuple[float, float] = (-2.0, 12.0)
 def um_to_v(x_um):
     """Convert a position from µm to sensor volts (scalar or array)."""
     return np.asarray(x_um, dtype=float) / UM_PER_V if np.ndim(x_um) else float(x_um) / UM_PER_V
-
-
-def v_to_um(x_v):
-    """Convert a position from sensor volts to µm (scalar or array)."""
-    return np.asarray(x_v, dtype=float) * UM_PER_V if np.ndim(x_v) else float(x_v) * UM_PER_V

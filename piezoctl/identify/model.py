@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
-from scipy.linalg import expm
 
 from piezoctl.errors import DataError
+from piezoctl.models.plant import zoh_block
 
 
 class IdentifyError(DataError):
@@ -64,11 +64,6 @@ class TransferModel:
     den: np.ndarray
     delay_s: float = 0.0
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
-
-    @classmethod
-    def second_order(cls, a1: float, a2: float, b: float, delay_s: float = 0.0) -> TransferModel:
-        """Eq (4): ``b / (s^2 + a1 s + a2)`` with an optional delay (s)."""
-        return cls(np.array([float(b)]), np.array([1.0, float(a1), float(a2)]), float(delay_s))
 
     @property
     def order(self) -> int:
@@ -240,17 +235,9 @@ def zoh_model(model: TransferModel, dt_s: float) -> SampledModel:
     d = int(np.floor(steps + 1e-12))
     eps = min(max(steps - d, 0.0), 1.0)
 
-    def block(tau):
-        """e^{Aτ} and ∫_0^τ e^{Aσ}dσ B, from one augmented exponential."""
-        big = np.zeros((n + 1, n + 1))
-        big[:n, :n] = a * tau
-        big[:n, n] = bvec * tau
-        e = expm(big)
-        return e[:n, :n], e[:n, n]
-
-    phi, _ = block(h)
-    e1, g1 = block((1.0 - eps) * h)
-    _, ge = block(eps * h)
+    phi, _ = zoh_block(a, bvec, h)
+    e1, g1 = zoh_block(a, bvec, (1.0 - eps) * h)
+    _, ge = zoh_block(a, bvec, eps * h)
     g0 = e1 @ ge
     return SampledModel(phi=phi, gamma1=g1, gamma0=g0, c=c, delay_samples=d, dt_s=float(dt_s),
                         dc_gain=float(model.num[-1] / model.den[-1]))

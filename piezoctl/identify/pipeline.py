@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piezoctl.config.schema import IdentificationConfig, ModelParams
+from piezoctl.config.schema import IdentificationConfig
 from piezoctl.identify.fit import FitResult, fit_model
 from piezoctl.identify.frf import FrequencyResponse, Recording, estimate_frf
 from piezoctl.identify.model import fit_percent
@@ -107,10 +107,6 @@ class Identification:
     def worst_coherence(self) -> float:
         """Smallest γ² in the band."""
         return self.frf.worst_coherence
-
-    def model_params(self, source: str | None = None) -> ModelParams:
-        """The model as the controllers take it (eq 4 only)."""
-        return ModelParams(a1=self.a1, a2=self.a2, b=self.b, source=source)
 
 
 def identify_recording(rec: Recording, settings: IdentificationConfig | None = None,

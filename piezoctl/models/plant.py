@@ -45,6 +45,35 @@ def state_matrix(a1: float, a2: float) -> np.ndarray:
     return np.array([[0.0, 1.0], [-a2, -a1]])
 
 
+def zoh_block(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """``e^{Aτ}`` and ``∫_0^τ e^{Aσ} dσ · b`` from one augmented matrix exponential.
+
+    The exact zero-order-hold step of ``s' = A s + b w`` over τ, for any order:
+    the virtual stage's plant (:func:`zoh_discretize`) and the identified
+    models of :mod:`piezoctl.identify.model` both step with it.
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+        Continuous state matrix (units of 1/time, times τ's unit).
+    b : ndarray, shape (n,)
+        Input vector.
+    tau : float
+        Hold time, in the time unit of ``a``.
+
+    Returns
+    -------
+    phi : ndarray, shape (n, n)
+    gamma : ndarray, shape (n,)
+    """
+    n = a.shape[0]
+    big = np.zeros((n + 1, n + 1))
+    big[:n, :n] = a * tau
+    big[:n, n] = b * tau
+    e = expm(big)
+    return e[:n, :n].copy(), e[:n, n].copy()
+
+
 def zoh_discretize(a1: float, a2: float, dt_s: float) -> SampledPlant:
     """Exact ZOH discretisation via the augmented matrix exponential.
 
@@ -61,16 +90,8 @@ def zoh_discretize(a1: float, a2: float, dt_s: float) -> SampledPlant:
     -------
     SampledPlant
     """
-    m = np.zeros((3, 3))
-    m[:2, :2] = state_matrix(a1, a2)
-    m[1, 2] = 1.0
-    e = expm(m * dt_s)
-    return SampledPlant(phi=e[:2, :2].copy(), gamma=e[:2, 2].copy(), dt_s=float(dt_s))
-
-
-def transfer_function(model: ModelParams) -> tuple[np.ndarray, np.ndarray]:
-    """Numerator and denominator of ``G(s) = b / (s^2 + a1 s + a2)`` (eq 4)."""
-    return np.array([model.b]), np.array([1.0, model.a1, model.a2])
+    phi, gamma = zoh_block(state_matrix(a1, a2), np.array([0.0, 1.0]), dt_s)
+    return SampledPlant(phi=phi, gamma=gamma, dt_s=float(dt_s))
 
 
 def natural_frequency(model: ModelParams) -> tuple[float, float]:

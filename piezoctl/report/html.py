@@ -15,6 +15,7 @@ from piezoctl import __version__
 from piezoctl.paper import paper_mae_um
 from piezoctl.report.loaders import RunFolder
 from piezoctl.report.style import display_name
+from piezoctl.units import UM_PER_V
 
 CSS = """
 body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,'DejaVu Sans',sans-serif;margin:0 auto;
@@ -77,7 +78,7 @@ def provenance_table(rf: RunFolder) -> str:
     rows += [(k, v) for k, v in sorted(a.items()) if k not in skip]
     if rf.hysteresis is not None:
         h = rf.hysteresis
-        rows += [("calibration |A_in|", f"{h.a_in_v:.5g} V"), ("calibration |A_out|", f"{10 * h.a_out_v:.5g} µm"),
+        rows += [("calibration |A_in|", f"{h.a_in_v:.5g} V"), ("calibration |A_out|", f"{UM_PER_V * h.a_out_v:.5g} µm"),
                  ("calibration ω", f"{h.omega_rad_s:g} rad/s")]
         rows += [(f"calibration {k[5:]}", v) for k, v in sorted(h.attrs.items())
                  if k.startswith("meta_") and k not in ("meta_omega_rad_s",)]
