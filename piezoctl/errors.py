@@ -43,3 +43,9 @@ class SimulationError(PiezoctlError, RuntimeError):
 
 class DataError(PiezoctlError, ValueError):
     """A data file (traces, hysteresis table) is missing or malformed."""
+
+
+class MissingInputError(DataError, FileNotFoundError):
+    """A file or folder the user named does not exist: a user error, exit code 2."""
+
+    exit_code = 2

@@ -36,7 +36,6 @@ def test_dash_h_is_help_for_the_app_and_each_command():
     (["simulate", "--bogus"], "No such option: --bogus"),
     (["simulaet"], "No such command 'simulaet'."),
     (["report"], "Missing argument"),
-    (["report", "/nonexistent"], "'/nonexistent' does not exist"),
 ])
 def test_every_usage_error_is_one_line_on_stderr_with_exit_2(args, says):
     result = run(*args)
@@ -45,6 +44,12 @@ def test_every_usage_error_is_one_line_on_stderr_with_exit_2(args, says):
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], result.stderr
     assert "-h')" in lines[0]  # where to look next
+
+
+def test_report_of_a_missing_folder_is_one_line_with_exit_2():
+    result = run("report", "/nonexistent")
+    assert result.exit_code == 2
+    assert result.stderr == "error: /nonexistent: run folder not found\n"
 
 
 def test_a_config_error_is_also_one_line_with_exit_2(tmp_path):

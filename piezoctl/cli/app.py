@@ -131,7 +131,7 @@ def fail(exc: PiezoctlError) -> None:
 
 
 def load(config: Path | None):
-    from piezoctl.config import Config, default_gains, dump_config, load_config
+    from piezoctl.config import Config, dump_config, load_config
 
-    cfg = Config(gains=default_gains()) if config is None else load_config(config)
+    cfg = Config() if config is None else load_config(config)  # Config(): the paper's set-up, Table 1 gains
     return cfg, dump_config(cfg)

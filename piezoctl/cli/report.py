@@ -23,7 +23,7 @@ class FigureFormat(str, Enum):
 @app.command()
 def report(
     run_dir: Annotated[Path, typer.Argument(help="Run folder (calibrate, simulate, compare, identify or a hardware "
-                                                 "session).", show_default=False, exists=True, file_okay=False)],
+                                                 "session).", show_default=False)],
     fmt: Annotated[FigureFormat, typer.Option("--format", "-f", help="Format of the files in figures/.")]
     = FigureFormat.png,
 ) -> None:

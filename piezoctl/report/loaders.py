@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from piezoctl.errors import DataError
+from piezoctl.errors import DataError, MissingInputError
 from piezoctl.io.hysteresis_file import read_hysteresis_file
 from piezoctl.units import UM_PER_V
 
@@ -296,7 +296,7 @@ def load_run_folder(path: Path) -> RunFolder:
     """
     path = Path(path)
     if not path.is_dir():
-        raise DataError(f"{path}: run folder not found")
+        raise MissingInputError(f"{path}: run folder not found")
     if not any((path / n).is_file() for n in KNOWN_FILES):
         raise DataError(f"{path}: not a run folder; expected one of {', '.join(KNOWN_FILES)} in it")
     rf = RunFolder(path=path, kind="unknown")

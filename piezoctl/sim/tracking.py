@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezoctl.config.budget import check_run_size
 from piezoctl.config.loader import gain_set
 from piezoctl.config.schema import Config
 from piezoctl.controllers.composite import make_controller
@@ -147,6 +148,7 @@ def run_tracking(
     duration = cfg.reference.duration_s if duration_s is None else float(duration_s)
     if not duration > 0:
         raise ConfigError(f"duration = {duration} s must be > 0 s")
+    check_run_size(cfg, duration)  # refuse, with the estimate, before allocating
     dt = cfg.dt_s
     ref = PeriodicReference.from_config(cfg.reference, omega_rad_s)
     ref.check_travel(cfg.stage.travel_um)
