@@ -136,6 +136,8 @@ def shape_from_config(cfg: ReferenceConfig) -> Shape:
     if cfg.shape == "triangle":
         return triangle_shape(cfg.smoothing_frac)
     if cfg.shape == "file":
+        if cfg.file is None:
+            raise DataError("reference.file: missing: reference.shape = file needs a file; allowed: a CSV or HDF5 file")
         return file_shape(cfg.file)
     raise DataError(f"reference.shape = {cfg.shape!r} unknown; allowed: sine, triangle, file")
 

@@ -61,7 +61,7 @@ def test_nesting_observer_with_k1_zero_is_emk():
     a = make_controller(EMK, MODEL, DT, 0.5, FF)
     b = make_controller(GainSet("observer", 90.0, 4130.0, k1=0.0), MODEL, DT, 0.5, FF)
     rng = np.random.default_rng(0)
-    for k in range(50):
+    for _ in range(50):
         args = (*rng.normal(size=4), rng.uniform(0, 6))
         assert a.step(*args) == b.step(*args)
 
@@ -73,7 +73,7 @@ def test_proposed_learning_memory_by_hand():
     kp = 6000.0 * DT  # continuous-time learning gain (default)
     xs = [0.10, 0.12, 0.11, 0.13, 0.125, 0.14]
     f_hat, r = [], []
-    for k, x in enumerate(xs):
+    for x in xs:
         c.step(x, 0.0, 0.0, 0.0, 0.0)
         r.append(c.parts[5])
         f_hat.append(c.parts[4])
@@ -153,7 +153,7 @@ def test_q_filtered_memory_by_hand():
     kp = 6000.0 * DT
     rng = np.random.default_rng(2)
     f_hat, r = [], []
-    for k in range(80):
+    for _ in range(80):
         c.step(0.1 + 0.01 * rng.normal(), 0.0, 0.0, 0.0, 0.0)
         f_hat.append(c.parts[4])
         r.append(c.parts[5])

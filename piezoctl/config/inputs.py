@@ -218,10 +218,6 @@ def model_file_keys() -> tuple[str, ...]:
     return tuple(model_file_class().__keys__)
 
 
-#: Where ``piezoctl schema`` says the schema lives, for editors that fetch it by URL.
-SCHEMA_ID = "https://piezoctl.invalid/schema/config.json"
-
-
 def json_schema() -> dict:
     """The JSON Schema (draft 2020-12) of a config file, generated from the declarations.
 
