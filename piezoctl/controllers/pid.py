@@ -144,7 +144,8 @@ class PIDController:
         self.table = np.zeros(1)
         self.parts = np.zeros(len(PARTS))
         #: State entries that are linear dynamic states (for the stability analysis).
-        self.probe_indices: tuple[int, ...] = (T_EPREV, T_I, T_D, T_X1, T_X2, T_Y1, T_Y2) if gains.notch_hz else (T_EPREV, T_I, T_D)
+        linear = (T_EPREV, T_I, T_D)
+        self.probe_indices: tuple[int, ...] = linear + (T_X1, T_X2, T_Y1, T_Y2) if gains.notch_hz else linear
         self.reset()
 
     def reset(self) -> None:
