@@ -10,8 +10,6 @@ printed tables and HDF5 traces.
 
 from __future__ import annotations
 
-import numpy as np
-
 #: Sensor scale of the P-517.3CD with the E-505 sensor module, µm per volt.
 UM_PER_V: float = 10.0
 #: Input range of the PI E-505 amplifier, V: the default envelope of every output to it.
@@ -20,4 +18,8 @@ AMPLIFIER_INPUT_V: tuple[float, float] = (-2.0, 12.0)
 
 def um_to_v(x_um):
     """Convert a position from µm to sensor volts (scalar or array)."""
+    if isinstance(x_um, (int, float)):
+        return float(x_um) / UM_PER_V
+    import numpy as np  # not at import: the config (which imports this module) needs no numpy
+
     return np.asarray(x_um, dtype=float) / UM_PER_V if np.ndim(x_um) else float(x_um) / UM_PER_V

@@ -54,6 +54,8 @@ def _section_keys() -> dict[str, tuple[str, ...]]:
 
 def __getattr__(name: str) -> Any:
     """The key lists (``TOP_KEYS``, ``GAIN_KEYS``, ...), derived from the schema on first use."""
+    if not name.endswith(("_KEYS", "_REQUIRED")):
+        raise AttributeError(name)
     if name == "GAIN_KEYS":
         return {c: inputs.gain_keys(c)[0] for c in CONTROLLERS}
     if name == "GAIN_REQUIRED":

@@ -20,8 +20,8 @@ in µm, voltages in V, times in s, angular velocities in rad/s.  Model
 coefficients are in sensor-volt units (1 V = 10 µm, eq 4).
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: the annotations are the rules, evaluated once here
+# rather than from strings each time pydantic or the dump reads them.
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
