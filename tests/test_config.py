@@ -580,3 +580,15 @@ def test_fields_other_commands_need_are_declared():
     assert load_config_text("dt_s: 1.0e-4").calibration.feedforward == "calibrated"
     message = only_problem("calibration: {feedforward: nope.h5}\n")
     assert "calibration.feedforward = 'nope.h5' refers to a missing file" in message
+
+
+def test_an_option_is_checked_by_the_rule_its_field_declares():
+    from piezoctl.config import CompareConfig
+    from piezoctl.config.loader import check_value
+
+    assert check_value(CompareConfig, "traces", "first:3", "--traces") == "first:3"
+    with pytest.raises(ConfigError) as info:
+        check_value(CompareConfig, "traces", "sometimes", "--traces")
+    # The same words as the config file's own message for compare.traces.
+    in_file = only_problem("compare: {traces: sometimes}\n")
+    assert str(info.value) == "--traces = 'sometimes' " + in_file.split("= 'sometimes' ", 1)[1]

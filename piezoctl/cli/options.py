@@ -9,14 +9,14 @@ a compare reproduces it.
 
 from __future__ import annotations
 
-import re
 from dataclasses import replace
 
 import yaml
 
 from piezoctl.config import CONTROLLERS, Config
+from piezoctl.config.loader import check_value
 from piezoctl.config.reader import suggest
-from piezoctl.config.schema import COMPARE_EXECUTORS
+from piezoctl.config.schema import CompareConfig
 from piezoctl.config.yamlio import NumberLoader
 from piezoctl.errors import ConfigError
 
@@ -138,18 +138,12 @@ def with_options(cfg: Config, *, omegas: str | None = None, controllers: str | N
         sweep[name] = values
         origins[name] = f"--set {text}"
     comp = replace(comp, sweep=sweep)
-    if executor is not None:
-        if executor not in COMPARE_EXECUTORS and not re.fullmatch(r"(tcp|tls)://\S+", executor):
-            raise ConfigError(f"--scheduler = {executor!r} is not a known executor; allowed: "
-                              f"{', '.join(COMPARE_EXECUTORS)} or tcp://HOST:PORT")
-        comp = replace(comp, executor=executor)
+    if executor is not None:  # by the rules the config's fields declare
+        comp = replace(comp, executor=check_value(CompareConfig, "executor", executor, "--scheduler"))
     if workers is not None:
         comp = replace(comp, workers=int(workers))
     if traces is not None:
-        if not re.fullmatch(r"auto|all|none|first:\d+", traces):
-            raise ConfigError(f"--traces = {traces!r} is not a traces policy; allowed: auto, all, none "
-                              "or first:N (N >= 0 an integer)")
-        comp = replace(comp, traces=traces)
+        comp = replace(comp, traces=check_value(CompareConfig, "traces", traces, "--traces"))
     if fail_above_um is not None:
         names = comp.controllers or tuple(cfg.gains)
         comp = replace(comp, thresholds={c: float(fail_above_um) for c in names})

@@ -260,3 +260,11 @@ def _describe(definition: dict) -> None:
         name = "lam" if key == "lambda" else key
         if name in attrs and "description" not in prop:
             prop["description"] = attrs[name]
+
+
+@functools.cache
+def field_adapter(cls: type, name: str) -> Any:
+    """A validator of one field of a schema class, by its declared rule."""
+    from pydantic import TypeAdapter
+
+    return TypeAdapter(hints(cls)[name])

@@ -398,3 +398,38 @@ def _cross_checks(cfg: Config, lines: Lines, failed: set[tuple] = frozenset()) -
         source, line = lines.of_key(("model",))
         found.append(Found(source, line, ("model",), "model: b / a2 is not finite; allowed: a finite static gain"))
     return found
+
+
+def check_value(section: type, field_name: str, value: Any, label: str) -> Any:
+    """Validate one value by a field's declared rule, for a command-line option that sets it.
+
+    Parameters
+    ----------
+    section : type
+        The schema class (``CompareConfig``).
+    field_name : str
+        The field (``'traces'``).
+    value
+        The option's value, as parsed.
+    label : str
+        How to name it in a message (``'--traces'``).
+
+    Returns
+    -------
+    The value as the config would hold it.
+
+    Raises
+    ------
+    ConfigError
+        One line: ``--traces = 'sometimes' is not a traces policy; allowed: ...``.
+    """
+    from pydantic import ValidationError
+
+    try:
+        return inputs.field_adapter(section, field_name).validate_python(value)
+    except ValidationError as exc:
+        error = exc.errors(include_url=False)[0]
+        ctx = error.get("ctx") or {}
+        problem = ctx.get("problem", error.get("msg", "is not allowed"))
+        allowed = str(ctx.get("allowed", "see `piezoctl schema`")).replace("{name}", field_name)
+        raise ConfigError(f"{label} = {value!r} {problem}; allowed: {allowed}") from None
