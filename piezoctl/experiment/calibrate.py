@@ -224,17 +224,18 @@ def validate(cfg: Config, result: CalibrationResult) -> float:
 
 def calibration_key(cfg: Config) -> str:
     """Hash of everything a calibration depends on (16 hex digits)."""
-    relevant = {
+    relevant: dict[str, object] = {
         "piezoctl_version": __version__,  # a new release may calibrate differently
         "dt_s": cfg.dt_s,
         "model": [cfg.model.a1, cfg.model.a2, cfg.model.b],
         "reference": [cfg.reference.shape, cfg.reference.offset_um, cfg.reference.trip_um,
                       cfg.reference.smoothing_frac if cfg.reference.shape == "triangle" else None,
                       _file_digest(cfg.reference.file) if cfg.reference.shape == "file" else None],
-        "stage": asdict(cfg.stage),
         "calibration": asdict(cfg.calibration),
     }
-    relevant["stage"]["model"].pop("source", None)
+    stage = asdict(cfg.stage)
+    stage["model"].pop("source", None)
+    relevant["stage"] = stage
     text = json.dumps(relevant, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
