@@ -50,3 +50,9 @@ class StorageError(PiezoctlError, OSError):
 
     The message names the path and the cause; nothing already written was changed.
     """
+
+
+class MissingInputError(DataError, FileNotFoundError):
+    """A file or folder the user named does not exist: a user error, exit code 2."""
+
+    exit_code = 2

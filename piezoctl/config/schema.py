@@ -1,24 +1,68 @@
-"""Typed configuration objects.
+"""Typed configuration objects: every config field, declared once.
 
-These frozen dataclasses are what the rest of piezoctl consumes; they are
-produced only by :func:`piezoctl.config.load_config`, which validates a YAML
-file against them.  Defaults reproduce the paper's set-up (Section 5 and 6.1),
-so a config may omit whole sections (``stage:``, ``calibration:``) and get the
-embedded virtual stage.
+These frozen dataclasses are what the rest of piezoctl consumes, and each
+field's annotation is also its rule: :mod:`piezoctl.config.fields` types carry
+the bounds, choices and shapes, pydantic validates a YAML file against them
+(:func:`piezoctl.config.load_config`), ``piezoctl schema`` prints their JSON
+Schema and :func:`piezoctl.config.dump_config` writes them back.  The allowed
+keys of a section are its fields (``lambda`` is the YAML name of ``lam``);
+a default is the value an omitted key takes (the sections of one command each,
+``device``, ``identification`` and ``compare``, are in :mod:`piezoctl.config.commands`
+and re-exported here).  Defaults reproduce the paper's
+set-up (Section 5 and 6.1), so a config may omit whole sections (``stage:``,
+``calibration:``) and get the embedded virtual stage.
+
+The bounds are what is physically and numerically meaningful for a 90 µm
+stage sampled at 1 Hz..1 MHz, so that no accepted value can overflow a
+computation or ask for an absurd allocation (what a run will allocate is
+checked as a whole by :func:`piezoctl.config.budget.check_run_size`).
 
 Units are part of every field name or docstring: positions the user writes are
 in µm, voltages in V, times in s, angular velocities in rad/s.  Model
 coefficients are in sensor-volt units (1 V = 10 µm, eq 4).
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: the annotations are the rules, evaluated once here
+# rather than from strings each time pydantic or the dump reads them.
 from dataclasses import dataclass, field
+from typing import Annotated, Any
 
-CONTROLLERS = ("emk", "observer", "proposed", "pid")
+from pydantic import Field
+
+from piezoctl.config.commands import (  # noqa: F401  (part of this module's API)
+    COMPARE_EXECUTORS,
+    DEVICE_AREFS,
+    CompareConfig,
+    DeviceConfig,
+    IdentificationConfig,
+)
+from piezoctl.config.fields import (
+    Bits,
+    Boolean,
+    FileRef,
+    OffString,
+    Required,
+    String,
+    Uses,
+    choice,
+    integer,
+    number,
+    numbers,
+    pair,
+)
+from piezoctl.config.limits import (  # noqa: F401  (part of this module's API)
+    CONTROLLERS,
+    DURATION_MAX_S,
+    GAIN_MAX,
+    OMEGA_MAX,
+    STRICT,
+    UM_MAX,
+    VOLTS,
+)
+from piezoctl.units import AMPLIFIER_INPUT_V
+
 LEARNING_LAWS = ("continuous", "literal")
 REFERENCE_SHAPES = ("sine", "triangle", "file")
-FEEDFORWARD_MODES = ("calibrated", "off")
 
 
 @dataclass(frozen=True)
@@ -37,15 +81,53 @@ class ModelParams:
         File the model was read from, for provenance.
     """
 
-    a1: float = 1.65e3
-    a2: float = 5.19e5
-    b: float = 5.53e5
-    source: str | None = None
+    __pydantic_config__ = STRICT
+
+    a1: Annotated[float, number(ge=0.0, le=1.0e7), Required()] = 1.65e3
+    a2: Annotated[float, number(ge=1.0, le=1.0e12), Required()] = 5.19e5
+    b: Annotated[float, number(ge=1.0e-6, le=1.0e15), Required()] = 5.53e5
+    source: str | None = field(default=None, metadata={"provenance": True})
 
     @property
     def static_gain(self) -> float:
         """DC gain ``b / a2`` in sensor V per amplifier-input V."""
         return self.b / self.a2
+
+
+@dataclass(frozen=True)
+class ModelFileInfo:
+    """What a model file (the ``model.yaml`` of ``piezoctl identify``) carries besides a1, a2, b.
+
+    Provenance and uncertainty: read and checked, not used by the controllers.
+    ``order`` and ``zeros`` must describe eq 4's model (2 poles, no zero).
+    """
+
+    __pydantic_config__ = STRICT
+
+    a1_se: Annotated[float, number(ge=0.0)] = 0.0
+    a2_se: Annotated[float, number(ge=0.0)] = 0.0
+    b_se: Annotated[float, number(ge=0.0)] = 0.0
+    delay_s: Annotated[float, number(ge=0.0, le=1.0)] = 0.0
+    delay_se_s: Annotated[float, number(ge=0.0)] = 0.0
+    order: Annotated[int, integer(ge=1, le=12)] = 2
+    zeros: Annotated[int, integer(ge=0, le=11)] = 0
+    num: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    den: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    num_se: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    den_se: Annotated[tuple[float, ...], numbers()] = (0.0,)
+    fit_percent: Annotated[float, number(le=100.0)] = 0.0
+    frf_fit_percent: Annotated[float, number(le=100.0)] = 0.0
+    worst_coherence: Annotated[float, number(ge=0.0, le=1.0)] = 0.0
+    band_hz: Annotated[tuple[float, float], pair(ge=0.0, le=1.0e6)] = (1.0, 2.0)
+    dt_s: Annotated[float, number(gt=0.0, le=1.0)] = 1.0e-4
+    data: Any = None
+    device: Any = None
+    identified_utc: Any = None
+    piezoctl_version: Any = None
+
+
+_GAIN = {"gt": 0.0, "le": GAIN_MAX}
+_LAWS = ("emk", "observer", "proposed")
 
 
 @dataclass(frozen=True)
@@ -93,22 +175,39 @@ class GainSet:
         File the gain set was read from.
     """
 
+    __pydantic_config__ = STRICT
+
     controller: str
-    lam: float
-    alpha: float
-    k1: float = 0.0
-    kp: float = 0.0
-    kq: float = 0.0
-    rho: float = 1.0e5
-    learning_law: str = "continuous"
-    q_filter_hz: float = 0.0
-    ki: float = 0.0
-    kd: float = 0.0
-    tau_c_s: float = 1.0e-3
-    d_filter_ratio: float = 10.0
-    notch_hz: float = 0.0
-    notch_q: float = 1.0
-    source: str | None = None
+    lam: Annotated[float, number(**_GAIN), Field(alias="lambda"), Uses(_LAWS, required=_LAWS)] = 0.0
+    alpha: Annotated[float, number(**_GAIN), Uses(_LAWS, required=_LAWS)] = 0.0
+    k1: Annotated[float, number(**_GAIN), Uses(("observer", "proposed"), required=("observer", "proposed"))] = 0.0
+    kp: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("proposed", "pid"), required=("proposed",))] = 0.0
+    kq: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("proposed",), required=("proposed",))] = 0.0
+    rho: Annotated[float, number(**_GAIN), Uses(("proposed",))] = 1.0e5
+    learning_law: Annotated[str, choice(*LEARNING_LAWS), Uses(("proposed",))] = "continuous"
+    q_filter_hz: Annotated[float, number(ge=0.0, le=1.0e6), Uses(("proposed",))] = 0.0
+    ki: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
+    kd: Annotated[float, number(ge=0.0, le=GAIN_MAX), Uses(("pid",))] = 0.0
+    tau_c_s: Annotated[float, number(gt=0.0, le=10.0), Uses(("pid",))] = 1.0e-3
+    d_filter_ratio: Annotated[float, number(gt=0.0, le=1.0e6), Uses(("pid",))] = 10.0
+    notch_hz: Annotated[float, number(ge=0.0, le=1.0e6), Uses(("pid",))] = 0.0
+    notch_q: Annotated[float, number(gt=0.0, le=1.0e6), Uses(("pid",))] = 1.0
+    source: str | None = field(default=None, metadata={"provenance": True})
+
+
+def default_gains() -> dict[str, GainSet]:
+    """The three gain sets of Table 1, used when a config has no ``gains:``.
+
+    Returns
+    -------
+    dict of str to GainSet
+        ``emk``, ``observer`` and ``proposed``.
+    """
+    return {
+        "emk": GainSet("emk", lam=90.0, alpha=4130.0),
+        "observer": GainSet("observer", lam=90.0, alpha=4130.0, k1=530.0),
+        "proposed": GainSet("proposed", lam=90.0, alpha=4130.0, k1=530.0, kp=6000.0, kq=19.0),
+    }
 
 
 @dataclass(frozen=True)
@@ -139,22 +238,26 @@ class ReferenceConfig:
         period of positions, µm, evenly spaced; resolved relative to the config.
     """
 
-    shape: str = "sine"
-    trip_um: float = 90.0
-    offset_um: float = 0.0
-    omega_rad_s: tuple[float, ...] = (10.0, 30.0, 50.0)
-    duration_s: float = 5.0
-    smoothing_frac: float = 0.05
-    file: str | None = None
+    __pydantic_config__ = STRICT
+
+    shape: Annotated[str, choice(*REFERENCE_SHAPES)] = "sine"
+    trip_um: Annotated[float, number(gt=0.0, le=UM_MAX)] = 90.0
+    offset_um: Annotated[float, number(ge=-UM_MAX, le=UM_MAX)] = 0.0
+    omega_rad_s: Annotated[tuple[float, ...], numbers(gt=0.0, le=OMEGA_MAX)] = (10.0, 30.0, 50.0)
+    duration_s: Annotated[float, number(gt=0.0, le=DURATION_MAX_S)] = 5.0
+    smoothing_frac: Annotated[float, number(gt=0.0, le=1.0)] = 0.05
+    file: Annotated[String | None, Field(json_schema_extra={"format": "path"})] = None
 
 
 @dataclass(frozen=True)
 class DriftConfig:
     """Thermal drift ``d(t) = offset + amplitude · sin(omega · t)``, sensor V/s^2."""
 
-    offset: float = 1.0e5
-    amplitude: float = 3.0e3
-    omega_rad_s: float = 1.0e-3
+    __pydantic_config__ = STRICT
+
+    offset: Annotated[float, number(ge=-1.0e9, le=1.0e9)] = 1.0e5
+    amplitude: Annotated[float, number(ge=-1.0e9, le=1.0e9)] = 3.0e3
+    omega_rad_s: Annotated[float, number(ge=0.0, le=OMEGA_MAX)] = 1.0e-3
 
 
 @dataclass(frozen=True)
@@ -179,10 +282,12 @@ class HysteresisConfig:
         trips see narrower loops, as on a real stack.
     """
 
-    operators: int = 12
-    loop_width_frac: float = 0.13
-    max_threshold_frac: float = 0.9
-    design_trip_um: float = 90.0
+    __pydantic_config__ = STRICT
+
+    operators: Annotated[int, integer(ge=1, le=200)] = 12
+    loop_width_frac: Annotated[float, number(ge=0.0, lt=0.5)] = 0.13
+    max_threshold_frac: Annotated[float, number(gt=0.0, lt=1.0)] = 0.9
+    design_trip_um: Annotated[float, number(gt=0.0, le=UM_MAX)] = 90.0
 
 
 @dataclass(frozen=True)
@@ -212,17 +317,19 @@ class StageConfig:
         Stage travel, µm; references outside it are refused.
     """
 
-    model: ModelParams = field(default_factory=ModelParams)
+    __pydantic_config__ = STRICT
+
+    model: Annotated[ModelParams, FileRef("model")] = field(default_factory=ModelParams)
     drift: DriftConfig = field(default_factory=DriftConfig)
     hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
-    noise_v: float = 1.0e-3
-    seed: int = 0
-    adc_bits: int = 16
-    adc_range_v: tuple[float, float] = (-10.0, 10.0)
-    dac_bits: int = 16
-    dac_range_v: tuple[float, float] = (-10.0, 10.0)
-    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
-    travel_um: tuple[float, float] = (0.0, 100.0)
+    noise_v: Annotated[float, number(ge=0.0, le=1.0)] = 1.0e-3
+    seed: Annotated[int, integer(ge=0, le=2**63 - 1)] = 0
+    adc_bits: Bits = 16
+    adc_range_v: Annotated[tuple[float, float], pair(**VOLTS)] = (-10.0, 10.0)
+    dac_bits: Bits = 16
+    dac_range_v: Annotated[tuple[float, float], pair(**VOLTS)] = (-10.0, 10.0)
+    amplifier_input_v: Annotated[tuple[float, float], pair(**VOLTS)] = AMPLIFIER_INPUT_V
+    travel_um: Annotated[tuple[float, float], pair(ge=-UM_MAX, le=UM_MAX)] = (0.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -244,18 +351,19 @@ class CalibrationConfig:
     tolerance_um : float
         How closely the output must span the reference's trip, µm.
     feedforward : str
-        The static-hysteresis feedforward (eq 20) the controllers use:
-        ``calibrated`` (default: calibrate, cached), ``off`` (none: the
-        paper's Section 5 case where h is cancelled exactly needs no table
-        when the stage has no hysteresis), or the absolute path of a
-        ``hysteresis.h5`` (written relative to the config, resolved on reading).
+        The static-hysteresis feedforward of eq 5-7: ``calibrated`` (default: calibrated
+        from this section), ``off`` (none), or the path of a ``hysteresis.h5`` (relative
+        to the config) to use instead.
     """
 
-    omega_rad_s: float = 1.0
-    periods: int = 5
-    include_drift: bool = False
-    tolerance_um: float = 0.05
-    feedforward: str = "calibrated"
+    __pydantic_config__ = STRICT
+
+    omega_rad_s: Annotated[float, number(ge=1.0e-2, le=1.0e3)] = 1.0
+    periods: Annotated[int, integer(ge=2, le=1000)] = 5
+    include_drift: Boolean = False
+    tolerance_um: Annotated[float, number(gt=0.0, le=100.0)] = 0.05
+    feedforward: Annotated[OffString, Field(json_schema_extra={"examples": ["calibrated", "off", "hysteresis.h5"]})] = (
+        "calibrated")
 
 
 @dataclass(frozen=True)
@@ -279,227 +387,16 @@ class Config:
         The YAML text as read, for provenance.
     """
 
-    dt_s: float = 1.0e-4
-    model: ModelParams = field(default_factory=lambda: ModelParams(a1=650.0))
-    gains: dict[str, GainSet] = field(default_factory=dict)
+    __pydantic_config__ = STRICT
+
+    dt_s: Annotated[float, number(ge=1.0e-6, le=1.0e-2)] = 1.0e-4
+    model: Annotated[ModelParams, FileRef("model")] = field(default_factory=lambda: ModelParams(a1=650.0))
+    gains: Annotated[dict[str, GainSet], FileRef("gain set")] = field(default_factory=default_gains)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     stage: StageConfig = field(default_factory=StageConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
-    device: DeviceConfig = field(default_factory=lambda: DeviceConfig())
-    identification: IdentificationConfig = field(default_factory=lambda: IdentificationConfig())
-    compare: CompareConfig = field(default_factory=lambda: CompareConfig())
-    source: str | None = None
-    text: str = ""
-
-
-DEVICE_AREFS = ("ground", "common", "diff", "other")
-
-
-@dataclass(frozen=True)
-class DeviceConfig:
-    """The real chain PCI-1716 → E-505 → P-517.3CD, and the safety of a session on it.
-
-    Used by the ``mock`` and ``comedi`` devices and by ``piezoctl track``; the
-    ``sim`` device ignores the converter fields (it uses ``stage:``).
-
-    Attributes
-    ----------
-    ai_subdevice, ai_channel, ai_range : int
-        Comedi analog-input subdevice, channel and range index (PCI-1716: 0, 0, 0 = ±10 V).
-    ai_range_v : tuple of float
-        The AI range the card must report for ``ai_range``, V; the mock's ADC range.
-    ai_bits : int
-        The mock ADC's resolution, bits (the card's comes from ``comedi_get_maxdata``).
-    ao_subdevice, ao_channel, ao_range : int
-        Comedi analog-output subdevice, channel and range index (PCI-1716: 1, 0, 0).
-    ao_range_v : tuple of float
-        The AO range the card must report for ``ao_range``, V; the mock's DAC range.
-    ao_bits : int
-        The mock DAC's resolution, bits.
-    aref : str
-        Analog reference of the AI channel: ``ground``, ``common``, ``diff`` or ``other``.
-    sensor_um_per_v : float
-        Sensor scaling, µm per sensor V (E-505 sensor module: 10).
-    sensor_offset_v : float
-        Sensor reading at zero displacement, V; subtracted from every reading.
-    amplifier_gain : float
-        E-505 voltage gain, output V per input V (10).
-    amplifier_input_v, amplifier_output_v : tuple of float
-        E-505 input range (−2..12 V) and output range (−30..130 V).
-    envelope_v : tuple of float
-        What the output guard lets out, V; must lie inside the amplifier's
-        input range and the card's AO range.
-    safe_v : float
-        Output a session starts and ends at, V; inside the envelope.
-    slew_v_per_s : float
-        Largest |Δu|/ΔT the guard lets out, V/s (1e4 V/s = 1 V a sample at 10 kHz).
-    ramp_v_per_s : float
-        Rate of the start-up and shutdown ramps, V/s; at most ``slew_v_per_s``.
-    settle_s : float
-        Hold at the reference's start before the controller starts, s.
-    travel_margin_um : float
-        How far the reference may reach beyond ``stage.travel_um``, µm.
-    following_error_um, following_error_s : float
-        Abort when |x − x_d| exceeds ``following_error_um`` for longer than
-        ``following_error_s`` (µm, s).
-    saturation_s : float
-        Abort when u is held at an envelope limit for longer than this, s.
-    stuck_samples : int
-        Abort when the sensor returns the same value this many samples in a
-        row while u moves by more than ``stuck_du_v`` (V).
-    stuck_du_v : float
-        See ``stuck_samples``, V.
-    read_timeout_s : float
-        Longest a sensor read may take before the session aborts, s.
-    overrun_budget : int
-        Overruns (a cycle not finished by the next tick) allowed after the
-        start-up grace before the session aborts; 0: none.
-    grace_s : float
-        Start-up grace during which overruns are counted but not held against the budget, s.
-    pace : bool
-        Pace the loop in real time; ``false`` (mock and sim only) runs as fast as it can.
-    latency_samples : int
-        Mock only: samples between an AO write and the amplifier seeing it.
-    realtime : bool
-        Ask for SCHED_FIFO, CPU affinity, mlockall and a frozen, disabled GC.
-    rt_priority : int
-        SCHED_FIFO priority, 1..99.
-    cpu : int
-        CPU the loop is pinned to; −1: the last CPU allowed.
-    fault_latch : str
-        File holding a latched fault; empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
-        else ``~/.local/state/piezoctl/fault.latch``.
-    """
-
-    ai_subdevice: int = 0
-    ai_channel: int = 0
-    ai_range: int = 0
-    ai_range_v: tuple[float, float] = (-10.0, 10.0)
-    ai_bits: int = 16
-    ao_subdevice: int = 1
-    ao_channel: int = 0
-    ao_range: int = 0
-    ao_range_v: tuple[float, float] = (-10.0, 10.0)
-    ao_bits: int = 16
-    aref: str = "ground"
-    sensor_um_per_v: float = 10.0
-    sensor_offset_v: float = 0.0
-    amplifier_gain: float = 10.0
-    amplifier_input_v: tuple[float, float] = (-2.0, 12.0)
-    amplifier_output_v: tuple[float, float] = (-30.0, 130.0)
-    envelope_v: tuple[float, float] = (-2.0, 10.0)
-    safe_v: float = 0.0
-    slew_v_per_s: float = 1.0e4
-    ramp_v_per_s: float = 100.0
-    settle_s: float = 0.02
-    travel_margin_um: float = 0.0
-    following_error_um: float = 10.0
-    following_error_s: float = 0.01
-    saturation_s: float = 0.05
-    stuck_samples: int = 500
-    stuck_du_v: float = 0.5
-    read_timeout_s: float = 0.01
-    overrun_budget: int = 0
-    grace_s: float = 0.05
-    pace: bool = True
-    latency_samples: int = 1
-    realtime: bool = True
-    rt_priority: int = 80
-    cpu: int = -1
-    fault_latch: str = ""
-
-
-@dataclass(frozen=True)
-class IdentificationConfig:
-    """The swept-sine identification of ``piezoctl identify`` (Section 2.1).
-
-    The device is brought to ``offset_v`` (overshooting by ``amplitude_v`` so
-    that rate-independent hysteresis memory is set at the top of the swing),
-    held ``settle_s``, then driven with a logarithmic chirp
-    ``offset_v + amplitude_v · sin(φ(t))`` sweeping ``band_hz`` in
-    ``duration_s``.  H1 and its coherence are estimated over ``band_hz`` and
-    the model ``G(s) = N(s)/D(s) · exp(-s delay)`` is fitted.
-
-    Attributes
-    ----------
-    amplitude_v : float
-        Peak amplitude of the swept sine, amplifier-input V (0.1 V: 0.2 V
-        peak-to-peak, the paper's 0.1 V signal read as an amplitude).
-    offset_v : float
-        Operating point the sweep is centred on, amplifier-input V.
-    band_hz : tuple of float
-        Sweep and analysis band (lo, hi), Hz.
-    duration_s : float
-        Length of the sweep, s.
-    settle_s : float
-        Hold at the operating point before the sweep, s (not recorded).
-    segment_s : float
-        Welch segment length, s; 0: automatic (three periods of band_hz[0],
-        rounded up to a power of two samples).
-    order : int
-        Number of poles n (2: eq 4).
-    zeros : int
-        Number of zeros m, 0 <= m < n.
-    delay_s : float
-        Input delay, s: fixed, or the start value when ``fit_delay``.
-    fit_delay : bool
-        Estimate the delay too.
-    min_coherence : float
-        Frequency points with γ² below it are left out of the fit.
-    min_coverage : float
-        Fraction of the band (on a log-frequency scale) that must reach
-        ``min_coherence`` for the fit to be trusted, in (0, 1].
-    """
-
-    amplitude_v: float = 0.1
-    offset_v: float = 4.0
-    band_hz: tuple[float, float] = (1.0, 2000.0)
-    duration_s: float = 20.0
-    settle_s: float = 0.5
-    segment_s: float = 0.0
-    order: int = 2
-    zeros: int = 0
-    delay_s: float = 0.0
-    fit_delay: bool = False
-    min_coherence: float = 0.5
-    min_coverage: float = 0.5
-
-
-COMPARE_EXECUTORS = ("processes", "serial", "local")
-
-
-@dataclass(frozen=True)
-class CompareConfig:
-    """Settings of ``piezoctl compare`` (the ``compare:`` section).
-
-    Attributes
-    ----------
-    controllers : tuple of str
-        Gain sets to compare; empty (default): every gain set in ``gains``.
-    sweep : dict of str to tuple
-        Dotted config path -> values to sweep, e.g. ``{'proposed.kp': (3000, 6000)}``
-        (a path starting with a controller is short for ``gains.<controller>...``).
-        Expanded into the cartesian product with ω and the controllers.
-    executor : str
-        ``processes`` (a local process pool, default), ``serial`` (in this
-        process), ``local`` (a Dask LocalCluster) or ``tcp://HOST:PORT`` (an
-        existing Dask scheduler).
-    workers : int
-        Worker processes for ``processes`` and ``local``; 0: one per core.
-    thresholds : dict of str to float
-        Largest acceptable MAE per controller, µm; a run above it fails the compare.
-    traces : str
-        Which runs keep their traces: ``auto`` (all without a sweep, none with
-        one), ``all``, ``none`` or ``first:N``.
-    saturation_frac : float
-        A run whose u sits at the amplifier rail for more than this fraction
-        of its samples fails as saturated.
-    """
-
-    controllers: tuple[str, ...] = ()
-    sweep: dict[str, tuple] = field(default_factory=dict)
-    executor: str = "processes"
-    workers: int = 0
-    thresholds: dict[str, float] = field(default_factory=dict)
-    traces: str = "auto"
-    saturation_frac: float = 0.05
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    compare: CompareConfig = field(default_factory=CompareConfig)
+    source: str | None = field(default=None, metadata={"provenance": True})
+    text: str = field(default="", metadata={"provenance": True})

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import lfilter
 
+from piezoctl import __version__
 from piezoctl.config.schema import Config
 from piezoctl.devices.base import Device
 from piezoctl.devices.sim import make_sim
@@ -236,7 +236,8 @@ def calibration_key(cfg: Config) -> str:
     calibration.pop("feedforward", None)  # what uses the table, not what makes it
     stage = asdict(cfg.stage)
     stage["model"].pop("source", None)
-    relevant = {
+    relevant: dict[str, object] = {
+        "piezoctl_version": __version__,  # a new release may calibrate differently
         "dt_s": cfg.dt_s,
         "model": [cfg.model.a1, cfg.model.a2, cfg.model.b],
         "reference": [cfg.reference.shape, cfg.reference.offset_um, cfg.reference.trip_um,
@@ -258,10 +259,9 @@ def _file_digest(path: str | None) -> str | None:
 
 def default_cache_dir() -> Path:
     """``$PIEZOCTL_CACHE_DIR``, else ``$XDG_CACHE_HOME/piezoctl``, else ``~/.cache/piezoctl``."""
-    if os.environ.get("PIEZOCTL_CACHE_DIR"):
-        return Path(os.environ["PIEZOCTL_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "piezoctl"
+    from piezoctl.paths import cache_dir
+
+    return cache_dir()
 
 
 def hysteresis_file_for(cfg: Config, hysteresis_file: Path | None = None,
