@@ -151,9 +151,9 @@ def test_feedforward_field_in_yaml(tmp_path):
         load_config(f)
     assert str(exc.value).count("\n") == 0
     assert "calibration.feedforward = 'nope.h5' refers to a missing file" in str(exc.value)
-    assert "allowed: calibrated, off, or the path" in str(exc.value)
+    assert "allowed: an existing file (relative to the config) or calibrated, off" in str(exc.value)
     f.write_text("calibration:\n  feedforward: 3\n")
-    with pytest.raises(ConfigError, match=r"c.yaml:2: calibration.feedforward = 3 expected calibrated, off"):
+    with pytest.raises(ConfigError, match=r"c.yaml:2: calibration.feedforward = 3 expected calibrated, off or a file path, got a number"):
         load_config(f)
 
 

@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import BeforeValidator, Field, GetCoreSchemaHandler, GetJsonSchemaHandler
+from pydantic import BeforeValidator, Field, GetCoreSchemaHandler, GetJsonSchemaHandler, WithJsonSchema
 from pydantic_core import PydanticCustomError, core_schema
 
 
@@ -227,12 +227,19 @@ def _string_check(value: Any) -> str:
 String = Annotated[str, BeforeValidator(_string_check)]
 
 
-def _off_check(value: Any) -> str:
-    return "off" if value is False else _string_check(value)
+def _feedforward_check(value: Any) -> str:
+    if value is False:  # YAML 1.1 reads a bare `off` as false: it means the choice
+        return "off"
+    if not isinstance(value, str) or not value:
+        raise refuse(f"expected calibrated, off or a file path, got {kind(value)}",
+                     "calibrated, off, or the path (relative to the config) of a hysteresis.h5")
+    return value
 
 
-#: A string where YAML 1.1's ``off`` (read as false) means the string ``'off'``.
-OffString = Annotated[str, BeforeValidator(_off_check)]
+#: ``calibration.feedforward``: ``calibrated``, ``off`` (YAML 1.1's bare ``off`` is false), or a file.
+Feedforward = Annotated[str, BeforeValidator(_feedforward_check),
+                        WithJsonSchema({"anyOf": [{"type": "string", "minLength": 1}, {"const": False}],
+                                        "examples": ["calibrated", "off", "hysteresis.h5"]})]
 
 
 def suggest(word: Any, choices: Any) -> str:

@@ -39,8 +39,8 @@ from piezoctl.config.commands import (  # noqa: F401  (part of this module's API
 from piezoctl.config.fields import (
     Bits,
     Boolean,
+    Feedforward,
     FileRef,
-    OffString,
     Required,
     String,
     Uses,
@@ -362,8 +362,7 @@ class CalibrationConfig:
     periods: Annotated[int, integer(ge=2, le=1000)] = 5
     include_drift: Boolean = False
     tolerance_um: Annotated[float, number(gt=0.0, le=100.0)] = 0.05
-    feedforward: Annotated[OffString, Field(json_schema_extra={"examples": ["calibrated", "off", "hysteresis.h5"]})] = (
-        "calibrated")
+    feedforward: Feedforward = "calibrated"
 
 
 @dataclass(frozen=True)
