@@ -54,7 +54,9 @@ def _change_a_digit(path):
     summary = json.loads(path.read_text())
     text = path.read_text()
     value = repr(summary["mae_um"])
-    i = text.index(value) + len(value) - 1  # the last digit of the MAE: still valid JSON
+    # the first decimal of the MAE: still valid JSON, and a different double (a change in the
+    # 17th significant digit may round back to the same value, which is no damage at all)
+    i = text.index(value) + value.index(".") + 1
     path.write_text(text[:i] + ("1" if text[i] != "1" else "2") + text[i + 1:])
 
 
