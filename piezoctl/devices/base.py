@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
+from piezoctl.devices.guard import DacCodes
 from piezoctl.errors import ConfigError, PiezoctlError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -60,11 +61,14 @@ class Device(Protocol):
     dt_s : float
         Sample period, s.
     limits : DeviceLimits
+    ao_codes : DacCodes
+        The AO converter (range, codes) the output guard quantises to.
     """
 
     identity: str
     dt_s: float
     limits: DeviceLimits
+    ao_codes: DacCodes
 
     def open(self) -> None:
         """Acquire the device and bring it to its safe state."""

@@ -33,6 +33,7 @@ import struct
 import sys
 
 from piezoctl.devices.base import DeviceError, DeviceLimits, register
+from piezoctl.devices.guard import DacCodes
 from piezoctl.units import UM_PER_V
 
 SYSTEM_DIST_PACKAGES = "/usr/lib/python3/dist-packages"
@@ -136,6 +137,7 @@ class ComediDevice:
         self.dt_s = cfg.dt_s
         self.identity = f"comedi:{self.path}"
         self.ao_range_v = tuple(self.d.ao_range_v)
+        self.ao_codes = DacCodes.of_bits(self.ao_range_v[0], self.ao_range_v[1], self.d.ao_bits)  # the card's once open
         self.limits = DeviceLimits(*self.d.envelope_v, *self.d.ai_range_v)
         self.c = None
         self.handle = None
@@ -243,6 +245,7 @@ class ComediDevice:
             self.limits = DeviceLimits(*d.envelope_v, self._cal(self.ai.to_phys(0)),
                                        self._cal(self.ai.to_phys(self.ai.maxdata)))
             self.ao_range_v = (self.ao.lo_v, self.ao.hi_v)
+            self.ao_codes = DacCodes(self.ao.lo_v, self.ao.hi_v, self.ao.maxdata)
             self.paced = self._try_timed_ai()
         except BaseException:
             self._close_handle()

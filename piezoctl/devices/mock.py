@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from piezoctl.devices.base import DeviceError, DeviceLimits, register
+from piezoctl.devices.guard import DacCodes
 from piezoctl.models.stage import Converter, VirtualStage, build_stage_physics
 from piezoctl.units import UM_PER_V
 
@@ -187,6 +188,7 @@ class MockDevice:
                                    self._calibrated(to_phys(0, self.ai_lo, self.ai_hi, self.ai_max)),
                                    self._calibrated(to_phys(self.ai_max, self.ai_lo, self.ai_hi, self.ai_max)))
         self.ao_range_v = (self.ao_lo, self.ao_hi)
+        self.ao_codes = DacCodes(self.ao_lo, self.ao_hi, self.ao_max)  # what the guard quantises to
         self.faults = tuple(faults)
         self.hw = hardware or MockHardware(os.environ.get(LOG_ENV) or None)
         self.latency = d.latency_samples

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from piezoctl.devices.base import DeviceLimits, register
+from piezoctl.devices.guard import DacCodes
 from piezoctl.models.stage import StagePhysics, VirtualStage, build_stage_physics
 
 
@@ -25,6 +26,7 @@ class SimDevice:
         lo, hi = physics.amplifier_input_v
         self.limits = DeviceLimits(max(lo, physics.dac.lo_v), min(hi, physics.dac.hi_v),
                                    physics.adc.lo_v, physics.adc.hi_v)
+        self.ao_codes = DacCodes.of_bits(physics.dac.lo_v, physics.dac.hi_v, physics.dac.bits)
 
     def open(self) -> None:
         """Start from rest, demagnetised, at t = 0."""

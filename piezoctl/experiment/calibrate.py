@@ -29,6 +29,7 @@ from scipy.signal import lfilter
 
 from piezoctl.config.schema import Config
 from piezoctl.devices.base import Device
+from piezoctl.devices.drive import drive_open_loop, guard_limits, refuse_outside
 from piezoctl.devices.sim import make_sim
 from piezoctl.errors import DataError, SimulationError
 from piezoctl.io.hysteresis_file import load_hysteresis, save_hysteresis
@@ -139,15 +140,14 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
     g = cfg.model.static_gain
     u_lo, u_span = lo / g, trip / g
     tol = um_to_v(cal.tolerance_um)
+    limits = guard_limits(cfg, device)  # every output through the guard, from and back to safe_v
     for it in range(1, MAX_ITERATIONS + 1):
-        device.open()
-        try:
-            y, _ = device.run_open_loop(u_lo + u_span * s_t)
-        finally:
-            device.close()
+        u_cmd = u_lo + u_span * s_t  # clamped by the guard while iterating; refused if the result needs it
+        y = drive_open_loop(device, u_cmd, limits).y_v
         y_loop = _phase_average(y, w, dt, TWO_PI / w, m)
         y_min, y_max = float(y_loop.min()), float(y_loop.max())
         if abs(y_min - lo) <= tol and abs(y_max - (lo + trip)) <= tol:
+            refuse_outside(u_cmd, limits, f"calibration of the {cfg.reference.trip_um:g} µm trip")
             break
         # Span: large-signal gain; midpoint: the operator's mean gain about u = 0.
         u_span *= trip / (y_max - y_min)
@@ -157,6 +157,7 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
         u_mid += (lo + trip / 2.0 - y_mid) / g_mid
         u_lo = u_mid - u_span / 2.0
     else:
+        refuse_outside(u_cmd, limits, f"calibration of the {cfg.reference.trip_um:g} µm trip")
         raise SimulationError(
             f"calibration output spans {y_min * UM_PER_V:.3f}..{y_max * UM_PER_V:.3f} µm after "
             f"{MAX_ITERATIONS} iterations, target {lo * UM_PER_V:.3f}..{(lo + trip) * UM_PER_V:.3f} µm "

@@ -25,6 +25,7 @@ import numpy as np
 
 from piezoctl.config.schema import Config, IdentificationConfig
 from piezoctl.devices.base import Device
+from piezoctl.devices.drive import drive_open_loop, guard_limits, refuse_outside
 from piezoctl.errors import LimitError
 from piezoctl.experiment.identify_files import model_yaml, write_frf, write_identify_traces
 from piezoctl.identify.frf import Recording
@@ -94,13 +95,11 @@ def record_sweep(cfg: Config, device: Device) -> Recording:
         raise LimitError(f"identification.band_hz upper end {s.band_hz[1]:g} Hz at or above Nyquist "
                          f"{0.5 / dt:g} Hz of the device (dt = {dt:g} s); allowed: below {0.45 / dt:g} Hz")
     setup, sweep = sweep_input(s, dt)
-    device.open()
-    try:
-        if setup.size:
-            device.run_open_loop(setup)
-        y, u = device.run_open_loop(sweep)
-    finally:
-        device.close()
+    limits = guard_limits(cfg, device)  # every output through the guard, from and back to safe_v
+    u_cmd = np.concatenate([setup, sweep])
+    refuse_outside(u_cmd, limits, "identification (set-up and sweep, offset_v ± amplitude_v)")
+    run = drive_open_loop(device, u_cmd, limits)
+    y, u = run.y_v[setup.size:], run.u_v[setup.size:]
     return Recording(u=np.asarray(u, dtype=float), y=np.asarray(y, dtype=float), dt_s=dt,
                      source=str(device.identity))
 

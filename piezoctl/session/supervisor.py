@@ -204,7 +204,7 @@ def _child(dev, ctrl, guard, ring, plan, cfg, w_fd, run_dir) -> int:
 def _supervise_safe(dev, limits: GuardLimits, ring: SharedRing, dt_s: float) -> str:
     """Drive the output safe from another process after the loop process died."""
     last = float(ring.header[H_LAST_U])
-    guard = OutputGuard(limits, last_v=last if math.isfinite(last) else limits.safe_v)
+    guard = OutputGuard(limits, last_v=last if math.isfinite(last) else limits.safe_v, dac=dev.ao_codes)
     if not hasattr(dev, "output_channel"):
         return f"{dev.identity} has no output to drive safe"
     ch = dev.output_channel()
@@ -268,7 +268,7 @@ def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float
                     timeout_ns=int(d.read_timeout_s * 1e9),
                     overrun_budget=d.overrun_budget if overrun_budget is None else int(overrun_budget),
                     pace=paced)
-    guard = OutputGuard(limits)
+    guard = OutputGuard(limits, dac=dev.ao_codes)  # in the codes the card receives
     dev.open()  # DeviceError: one line, nothing written yet
     out_dir = _new_folder(out_dir)
     (out_dir / "config.yaml").write_text(config_yaml)
