@@ -1,20 +1,26 @@
-"""Streaming a session's trace to HDF5 while it runs, so that no acquired sample is lost.
+"""Streaming a session's trace to disk while it runs, so that no acquired sample is lost.
 
 The loop (in its own process) writes each sample into a :class:`SharedRing`
 and bumps a committed counter; a writer thread of the supervisor process
-(:class:`StreamWriter`) appends what is committed to ``traces.h5`` at least
-every 0.1 s, then flushes the file and fsyncs it.  The loop never touches
-the file.
+(:class:`StreamWriter`) appends what is committed to the append-only journal
+``traces.journal`` (:mod:`piezoctl.io.journal`: checksummed blocks, never
+rewritten) at least every 0.1 s, then fsyncs it.  The loop never touches a
+file.  ``traces.h5`` is a skeleton (status ``running``, no samples) while the
+session runs; at the close it is written whole from the journal under a
+temporary name and renamed into place (:meth:`TraceStream.close`).
 
-File status (root and run-group attribute ``status``): ``running`` while the
-session runs; ``completed``, ``aborted: <reason>`` or ``interrupted`` (the signal in ``stop_signal``)
-written only after the file was closed cleanly (:func:`mark_status`).
+File status (root and run-group attribute ``status``): ``running`` until the
+session's end is on disk; ``completed``, ``aborted: <reason>`` or
+``interrupted`` (the signal in ``stop_signal``) written after the file was
+closed cleanly (:func:`mark_status`, which then removes the journal).
 
-Recovery of a file left by a killed session (status still ``running``): the
-attribute ``samples_flushed`` of the run group counts the samples known to be
-on disk; :func:`recover` trims every dataset to it and sets the status to
-``interrupted: recovered``.  Datasets are contiguous in time, so the file
-opens with plain h5py (no SWMR, no ``h5clear``).
+Recovery of a run left by a killed session (``piezoctl recover RUN_DIR``,
+:func:`recover_run`): a journal still there means the session never
+finished; ``traces.h5`` is rebuilt from the journal's whole blocks, every
+sample bit for bit as the loop recorded it, status ``interrupted:
+recovered``.  Crash consistent by construction: at any instant the journal
+holds every block written before it (a torn last block is dropped), and
+``traces.h5`` is either the old file or the new one.
 """
 
 from __future__ import annotations
@@ -22,19 +28,21 @@ from __future__ import annotations
 import mmap
 import os
 import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from piezoctl.errors import DataError
-from piezoctl.io.traces import LONG_NAMES, stamp_provenance
+from piezoctl.io.journal import JournalMeta, JournalWriter, fsync_dir, journal_path, read_blocks, read_columns, write_h5
 
 #: Header slots of the shared ring (float64).
 H_N, H_WRITTEN, H_LAST_U, H_PHASE, H_BEAT, H_OVERRUNS, H_RAMP_N = range(7)
 N_HEADER = 8
 FLUSH_PERIOD_S = 0.05
-_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+RECOVERED = "interrupted: recovered"
 
 
 class SharedRing:
@@ -76,13 +84,37 @@ class SharedRing:
             self.header[H_RAMP_N] = n + 1
 
 
+class _JournalColumns(Mapping):
+    """The journal's samples by column name, read when asked (``stream.ds["e"][()]``)."""
+
+    def __init__(self, stream: TraceStream):
+        self.stream = stream
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self.stream.names:
+            raise KeyError(name)
+        return read_columns(self.stream.journal.path, [name])[name]
+
+    def __iter__(self):
+        return iter(self.stream.names)
+
+    def __len__(self) -> int:
+        return len(self.stream.names)
+
+
 class TraceStream:
-    """An HDF5 trace file grown block by block.
+    """A session's trace, streamed to an append-only journal and made into ``traces.h5`` at close.
+
+    At creation ``traces.journal`` gets its header and ``traces.h5`` a
+    skeleton (no samples, status ``running``); :meth:`append` adds samples to
+    the journal only; :meth:`close` writes the whole ``traces.h5`` from the
+    journal under a temporary name and renames it into place.  The journal is
+    removed by :func:`mark_status`, once the final status is on disk.
 
     Parameters
     ----------
     path : Path
-        File to create (must not exist).
+        Trace file to create (must not exist, nor its journal).
     group : str
         Run name, the group ``/runs/<group>``.
     columns : sequence of (name, units)
@@ -91,58 +123,59 @@ class TraceStream:
         Run-group attributes.
     config_yaml : str
         Resolved config, stored as a root attribute.
+
+    Attributes
+    ----------
+    n : int
+        Samples appended.
+    ds : mapping of str to ndarray
+        The samples in the journal, by column (read on access).
     """
 
     def __init__(self, path: Path, group: str, columns, attrs: dict, config_yaml: str, kind: str = "track"):
         self.path = Path(path)
-        self.f = h5py.File(self.path, "w-")
-        f = self.f
-        stamp_provenance(f, config_yaml=config_yaml, kind=kind, status="running")
-        self.g = f.create_group("runs").create_group(group)
-        for k, v in attrs.items():
-            self.g.attrs[k] = "none" if v is None else v
-        self.g.attrs["status"] = "running"
-        self.g.attrs["samples_flushed"] = 0
-        self.ds = {}
-        for name, units in columns:
-            ds = self.g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(4096,), dtype="f8", **_OPTS)
-            ds.attrs["units"] = units
-            ds.attrs["long_name"] = LONG_NAMES.get(name, name)
-            self.ds[name] = ds
-        self.ds["t"].make_scale("t")
-        for name, ds in self.ds.items():
-            if name != "t":
-                ds.dims[0].attach_scale(self.ds["t"])
+        if self.path.exists():
+            raise DataError(f"{self.path}: trace file already exists; refusing to overwrite it")
+        self.names = [name for name, _units in columns]
+        meta = JournalMeta(group, [(name, units) for name, units in columns],
+                           {k: ("none" if v is None else v) for k, v in attrs.items()}, config_yaml, kind)
+        self.journal = JournalWriter(journal_path(self.path), meta)
+        self.extras: list = []
         self.n = 0
-        self.sync()
+        self.ds = _JournalColumns(self)
+        write_h5(self.journal.path, self.path, status="running")
 
     def append(self, block: dict) -> None:
         """Append equal-length arrays, one per column."""
         m = len(block["t"])
         if m == 0:
             return
-        for name, ds in self.ds.items():
-            ds.resize((self.n + m,))
-            ds[self.n:] = block[name]
+        self.journal.append(np.column_stack([np.asarray(block[k], dtype=float) for k in self.names]))
         self.n += m
 
     def sync(self) -> None:
-        """Record the sample count, flush HDF5's buffers and fsync the file."""
-        self.g.attrs["samples_flushed"] = self.n
-        self.f.flush()
-        os.fsync(self.f.id.get_vfd_handle())
+        """fsync the journal: every sample appended so far is on disk."""
+        self.journal.sync()
 
     def write_extra(self, name: str, data: np.ndarray, units: str, long_name: str) -> None:
-        """A dataset outside the time base (e.g. the shutdown ramp)."""
-        ds = self.g.create_dataset(name, data=np.asarray(data, dtype=float), **_OPTS)
-        ds.attrs["units"], ds.attrs["long_name"] = units, long_name
+        """A dataset outside the time base (e.g. the shutdown ramp), written at :meth:`close`."""
+        self.extras.append((name, np.asarray(data, dtype=float), units, long_name))
 
     def close(self, attrs: dict | None = None) -> None:
-        """Write final attributes, sync and close (the status stays ``running``; see :func:`mark_status`)."""
-        for k, v in (attrs or {}).items():
-            self.g.attrs[k] = "none" if v is None else v
-        self.sync()
-        self.f.close()
+        """Close the journal and write ``traces.h5`` from it with ``attrs`` (status still ``running``).
+
+        Raises
+        ------
+        DataError
+            The file cannot be written (the journal stays, for :func:`recover`).
+        """
+        self.journal.close()
+        final = {k: ("none" if v is None else v) for k, v in (attrs or {}).items()}
+        try:
+            write_h5(self.journal.path, self.path, status="running", attrs=final, extras=self.extras)
+        except OSError as exc:
+            raise DataError(f"{self.path}: cannot write the trace file ({exc}); the samples are kept in "
+                            f"{self.journal.path} (piezoctl recover {self.path.parent})") from None
 
 
 class StreamWriter(threading.Thread):
@@ -190,50 +223,114 @@ class StreamWriter(threading.Thread):
 
 
 def mark_status(path: Path, status: str) -> None:
-    """Set the status of a cleanly closed trace file (root and every run), then fsync it."""
+    """Set the final status of a closed trace file (root and every run), fsync it, drop its journal."""
     with h5py.File(path, "r+") as f:
         f.attrs["status"] = status
         for g in f["runs"].values():
             g.attrs["status"] = status
         f.flush()
         os.fsync(f.id.get_vfd_handle())
+    journal_path(path).unlink(missing_ok=True)
+    fsync_dir(Path(path).parent)
 
 
 def read_status(path: Path) -> str:
-    """The status attribute of a trace file."""
-    with h5py.File(path, "r") as f:
-        return str(f.attrs.get("status", "unknown"))
+    """The status attribute of a trace file (``running`` while only its journal is sure)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return str(f.attrs.get("status", "unknown"))
+    except OSError:
+        if journal_path(path).exists():
+            return "running"
+        raise
 
 
-def recover(path: Path) -> dict:
-    """Make a trace file left by a killed session consistent.
+@dataclass
+class Recovery:
+    """What :func:`recover_run` did.
 
-    Trims every time-based dataset of each run to its ``samples_flushed``
-    and sets a ``running`` status to ``interrupted: recovered``.
-
-    Returns
-    -------
-    dict
+    Attributes
+    ----------
+    path : Path
+        The trace file.
+    samples : dict
         Run name → samples kept.
+    t_last_s : dict
+        Run name → time of the last sample kept, s (NaN when none).
+    action : str
+        ``rebuilt from the journal``, ``trimmed to samples_flushed`` or ``nothing to do``.
+    status : str
+        The file's status afterwards.
+    """
+
+    path: Path
+    samples: dict
+    t_last_s: dict
+    action: str
+    status: str
+
+
+def recover_run(path: Path) -> Recovery:
+    """Make a trace file left by a killed session readable and consistent (idempotent).
+
+    * A journal next to it (the session never marked its final status):
+      ``traces.h5`` is rebuilt from the journal's whole blocks, status
+      ``interrupted: recovered``, and the journal removed.
+    * No journal, status ``running`` (a file of the older in-place format):
+      every time-based dataset is trimmed to ``samples_flushed``.
+    * Otherwise nothing changes.
 
     Raises
     ------
     DataError
-        The file cannot be opened.
+        Neither a readable trace file nor a journal.
     """
-    kept = {}
+    path = Path(path)
+    jp = journal_path(path)
+    action = "nothing to do"
     try:
-        with h5py.File(path, "r+") as f:
+        if jp.exists() and _final_and_whole(path, jp):
+            jp.unlink()  # killed between marking the final status and removing the journal
+        elif jp.exists():
+            write_h5(jp, path, status=RECOVERED)
+            jp.unlink()
+            fsync_dir(path.parent)
+            action = "rebuilt from the journal"
+        with h5py.File(path, "r+" if action == "nothing to do" else "r") as f:
+            samples, t_last = {}, {}
             for name, g in f["runs"].items():
-                n = int(g.attrs.get("samples_flushed", 0))
-                for ds in g.values():
-                    if isinstance(ds, h5py.Dataset) and ds.maxshape == (None,) and ds.shape[0] > n:
-                        ds.resize((n,))
-                kept[name] = n
+                n = int(g.attrs.get("samples_flushed", g["t"].shape[0] if "t" in g else 0))
                 if str(g.attrs.get("status", "")) == "running":
-                    g.attrs["status"] = "interrupted: recovered"
+                    for ds in g.values():
+                        if isinstance(ds, h5py.Dataset) and ds.maxshape == (None,) and ds.shape[0] > n:
+                            ds.resize((n,))
+                    g.attrs["status"] = RECOVERED
+                    action = "trimmed to samples_flushed"
+                samples[name] = n
+                t_last[name] = float(g["t"][n - 1]) if n and "t" in g else float("nan")
             if str(f.attrs.get("status", "")) == "running":
-                f.attrs["status"] = "interrupted: recovered"
+                f.attrs["status"] = RECOVERED
+            status = str(f.attrs.get("status", "unknown"))
     except OSError as exc:
         raise DataError(f"{path}: cannot open the trace file for recovery ({exc})") from None
-    return kept
+    return Recovery(path, samples, t_last, action, status)
+
+
+def _final_and_whole(path: Path, journal: Path) -> bool:
+    """Whether ``path`` opens, has a final status and holds every sample of ``journal``."""
+    try:
+        with h5py.File(path, "r") as f:
+            if str(f.attrs.get("status", "running")) == "running":
+                return False
+            n = {int(g.attrs.get("samples_flushed", -1)) for g in f["runs"].values()}
+    except (OSError, KeyError):
+        return False
+    try:
+        return n == {sum(b.shape[0] for b in read_blocks(journal))}
+    except DataError:
+        return True  # the journal is damaged; the final file is the record
+
+
+def recover(path: Path) -> dict:
+    """:func:`recover_run`, returning run name → samples kept."""
+    return recover_run(path).samples

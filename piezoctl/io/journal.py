@@ -1,0 +1,261 @@
+"""The trace journal: an append-only, checksummed record of a session's samples.
+
+A session's writer never rewrites what it wrote: it appends blocks of samples
+to ``traces.journal`` and fsyncs the file at least every 0.1 s.  Whatever
+instant the writer dies at (``kill -9``, a power cut after the last fsync),
+the journal holds a prefix of whole, checksummed blocks followed at most by
+one torn block, which :func:`read_blocks` stops before.  ``traces.h5`` is made
+from the journal (:func:`write_h5`), under a temporary name renamed into
+place, at the session's close and by recovery.
+
+Layout (little-endian):
+
+* **header**: ``PZJOURN1`` (8 bytes), length L of the metadata (uint32),
+  CRC-32 of the metadata (uint32), then L bytes of UTF-8 JSON: ``group``,
+  ``columns`` (``[name, units]``, ``t`` first), ``attrs``, ``config_yaml``, ``kind``;
+* **blocks**, each: magic ``0x4B4C4250`` (uint32), rows n (uint32), index of
+  its first sample (uint64), CRC-32 of the payload (uint32), CRC-32 of the
+  preceding 20 bytes (uint32), then the payload: n rows of one float64 per
+  column, row-major, exactly as the loop recorded them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from piezoctl.errors import DataError
+
+MAGIC = b"PZJOURN1"
+_HEAD = struct.Struct("<8sII")
+_BLOCK = struct.Struct("<IIQII")
+BLOCK_MAGIC = 0x4B4C4250
+#: Most rows in one block (a block is written with one ``write``).
+MAX_BLOCK_ROWS = 4096
+#: The ``traces.h5`` layout while and after streaming.
+H5_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+H5_CHUNK = 4096
+
+
+def journal_path(trace_path: Path) -> Path:
+    """The journal of a trace file: ``traces.h5`` → ``traces.journal``."""
+    return Path(trace_path).with_suffix(".journal")
+
+
+@dataclass
+class JournalMeta:
+    """What the journal's header holds.
+
+    Attributes
+    ----------
+    group : str
+        Run name (``/runs/<group>``).
+    columns : list of (str, str)
+        Dataset names and units, ``t`` first.
+    attrs : dict
+        Run-group attributes at the start.
+    config_yaml : str
+    kind : str
+    """
+
+    group: str
+    columns: list
+    attrs: dict
+    config_yaml: str
+    kind: str = "track"
+
+    def encode(self) -> bytes:
+        body = json.dumps({"group": self.group, "columns": [list(c) for c in self.columns], "attrs": self.attrs,
+                           "config_yaml": self.config_yaml, "kind": self.kind}, default=_jsonable).encode()
+        return _HEAD.pack(MAGIC, len(body), zlib.crc32(body)) + body
+
+
+def _jsonable(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)
+
+
+def _write_all(fd: int, data: bytes | memoryview) -> None:
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
+
+
+def fsync_dir(path: Path) -> None:
+    """fsync a folder, so that a create or rename in it is on disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class JournalWriter:
+    """Append-only writer of a journal (created here; must not exist).
+
+    Parameters
+    ----------
+    path : Path
+    meta : JournalMeta
+    """
+
+    def __init__(self, path: Path, meta: JournalMeta):
+        self.path, self.meta = Path(path), meta
+        self.n_cols = len(meta.columns)
+        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        self.n = 0
+        _write_all(self.fd, meta.encode())
+        self.sync()
+        fsync_dir(self.path.parent)
+
+    def append(self, rows: np.ndarray) -> None:
+        """Append samples ``rows`` (m, n_cols) in blocks of at most :data:`MAX_BLOCK_ROWS`."""
+        rows = np.ascontiguousarray(rows, dtype="<f8")
+        if rows.ndim != 2 or rows.shape[1] != self.n_cols:
+            raise ValueError(f"journal rows of shape {rows.shape}; expected (m, {self.n_cols})")
+        for a in range(0, rows.shape[0], MAX_BLOCK_ROWS):
+            part = rows[a:a + MAX_BLOCK_ROWS]
+            payload = part.tobytes()
+            head = struct.pack("<IIQI", BLOCK_MAGIC, part.shape[0], self.n, zlib.crc32(payload))
+            _write_all(self.fd, head + struct.pack("<I", zlib.crc32(head)) + payload)
+            self.n += part.shape[0]
+
+    def sync(self) -> None:
+        """fsync the journal: every sample appended so far is on disk."""
+        os.fsync(self.fd)
+
+    def close(self) -> None:
+        """fsync and close."""
+        if self.fd >= 0:
+            self.sync()
+            os.close(self.fd)
+            self.fd = -1
+
+
+def read_meta(path: Path) -> tuple[JournalMeta, int]:
+    """The journal's header and the offset of its first block.
+
+    Raises
+    ------
+    DataError
+        No journal, or a header that is not one (wrong magic, torn, bad checksum).
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_HEAD.size)
+            if len(head) < _HEAD.size:
+                raise DataError(f"{path}: journal header is torn ({len(head)} bytes); nothing to recover")
+            magic, n, crc = _HEAD.unpack(head)
+            body = f.read(n)
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read the journal ({exc.strerror or exc})") from None
+    if magic != MAGIC or len(body) != n or zlib.crc32(body) != crc:
+        raise DataError(f"{path}: not a piezoctl trace journal, or its header is damaged")
+    d = json.loads(body)
+    meta = JournalMeta(d["group"], [tuple(c) for c in d["columns"]], d["attrs"], d["config_yaml"], d["kind"])
+    return meta, _HEAD.size + n
+
+
+def read_blocks(path: Path) -> Iterator[np.ndarray]:
+    """The journal's whole, valid blocks in order, each (n, n_cols) float64; stops at the first torn one."""
+    meta, offset = read_meta(path)
+    n_cols, expect = len(meta.columns), 0
+    with open(path, "rb") as f:
+        f.seek(offset)
+        while True:
+            head = f.read(_BLOCK.size)
+            if len(head) < _BLOCK.size:
+                return
+            magic, n, first, crc, head_crc = _BLOCK.unpack(head)
+            if magic != BLOCK_MAGIC or zlib.crc32(head[:-4]) != head_crc or first != expect \
+                    or not 0 < n <= MAX_BLOCK_ROWS:
+                return
+            payload = f.read(n * n_cols * 8)
+            if len(payload) != n * n_cols * 8 or zlib.crc32(payload) != crc:
+                return
+            expect += n
+            yield np.frombuffer(payload, dtype="<f8").reshape(n, n_cols)
+
+
+def read_columns(path: Path, names=None) -> dict[str, np.ndarray]:
+    """The journal's valid samples as columns (all, or ``names``), each shape (K,)."""
+    meta, _ = read_meta(path)
+    idx = {name: i for i, (name, _u) in enumerate(meta.columns)}
+    want = list(idx) if names is None else list(names)
+    parts: dict[str, list] = {k: [] for k in want}
+    for b in read_blocks(path):
+        for k in want:
+            parts[k].append(b[:, idx[k]])
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
+
+
+def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None, extras=()) -> int:
+    """Make the documented ``traces.h5`` at ``out`` from the journal, atomically.
+
+    The file is written as ``out`` + ``.tmp``, fsynced and renamed over
+    ``out``; a reader sees the old file or the new one, never a part.
+
+    Parameters
+    ----------
+    journal, out : Path
+    status : str
+        Root and run-group ``status``.
+    attrs : dict, optional
+        Run-group attributes added to the journal's.
+    extras : iterable of (name, data, units, long_name)
+        Datasets outside the time base.
+
+    Returns
+    -------
+    int
+        Samples written (the journal's valid prefix).
+    """
+    import h5py
+
+    from piezoctl.io.traces import LONG_NAMES, stamp_provenance
+
+    meta, _ = read_meta(journal)
+    tmp = Path(str(out) + ".tmp")
+    tmp.unlink(missing_ok=True)
+    n = 0
+    with h5py.File(tmp, "w") as f:
+        stamp_provenance(f, config_yaml=meta.config_yaml, kind=meta.kind, status=status)
+        g = f.create_group("runs").create_group(meta.group)
+        for k, v in {**meta.attrs, **(attrs or {})}.items():
+            g.attrs[k] = "none" if v is None else v
+        ds = {}
+        for name, units in meta.columns:
+            d = g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(H5_CHUNK,), dtype="f8", **H5_OPTS)
+            d.attrs["units"], d.attrs["long_name"] = units, LONG_NAMES.get(name, name)
+            ds[name] = d
+        ds["t"].make_scale("t")
+        for name, d in ds.items():
+            if name != "t":
+                d.dims[0].attach_scale(ds["t"])
+        for b in read_blocks(journal):
+            m = b.shape[0]
+            for i, d in enumerate(ds.values()):
+                d.resize((n + m,))
+                d[n:] = b[:, i]
+            n += m
+        for name, data, units, long_name in extras:
+            e = g.create_dataset(name, data=np.asarray(data, dtype=float), **H5_OPTS)
+            e.attrs["units"], e.attrs["long_name"] = units, long_name
+        g.attrs["samples_flushed"] = n
+        g.attrs["status"] = status
+        f.flush()
+        os.fsync(f.id.get_vfd_handle())
+    os.replace(tmp, out)
+    fsync_dir(Path(out).parent)
+    return n
