@@ -26,9 +26,11 @@ test: install
 bench: install
 	$(BIN)/python benchmarks/run_all.py
 
-# Long-run behaviour of the learning law (10 simulated minutes at 50 rad/s, with and without the Q-filter).
+# Long-run behaviour of the learning law (10 simulated minutes at 50 rad/s, with and without the Q-filter),
+# then the kill -9 battery: 200 kills of the trace writer, 20 of a session's supervisor, and the tally.
 soak: install
 	$(BIN)/python benchmarks/soak.py
+	$(BIN)/python benchmarks/soak_kill.py --trials 200 --session-trials 20
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

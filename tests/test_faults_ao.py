@@ -162,3 +162,63 @@ def test_the_sim_device_input_passes_the_same_guard():
     np.testing.assert_array_equal(run.u_v, out)  # the stage got exactly that
     per_sample = np.floor(0.01 / dac.lsb_v) * dac.lsb_v  # 100 V/s × 0.1 ms in whole codes
     assert abs(run.ramp_in_n - (6.0 - 2.0) / per_sample) <= 1 and run.ramp_out_n == run.ramp_in_n
+
+
+# -- track sessions ----------------------------------------------------------------------------
+
+class BangBang:
+    """Wraps a controller; asks for ±50 V, flipping every 37 samples (the guard must cut every one)."""
+
+    def __init__(self, ctrl):
+        self.c, self.i = ctrl, 0
+        self.parts, self.part_names = ctrl.parts, ctrl.part_names
+
+    def reset(self):
+        self.c.reset()
+        self.i = 0
+
+    def step(self, *a):
+        self.c.step(*a)
+        self.i += 1
+        return 50.0 if (self.i // 37) % 2 else -50.0
+
+
+def track_on_mock(tmp_path, controller=None, reference=None, **device):
+    from piezoctl.config import dump_config
+    from piezoctl.controllers.composite import make_controller
+    from piezoctl.session.supervisor import run_track
+
+    cfg = load_config(PAPER)
+    dev = dict(pace=False, realtime=False, read_timeout_s=1.0, fault_latch=str(tmp_path / "fault.latch"))
+    cfg = replace(cfg, device=replace(cfg.device, **{**dev, **device}),
+                  reference=replace(cfg.reference, **(reference or {})))
+    hw = MockHardware(str(tmp_path / "ao"))
+    ctrl = make_controller(cfg.gains["proposed"], cfg.model, cfg.dt_s, 2 * np.pi / 30)
+    res = run_track(cfg, dump_config(cfg), "proposed", 30.0, 0.2, tmp_path / "run", device=MockDevice(cfg, (), hw),
+                    ctrl=controller(ctrl) if controller else ctrl, echo=lambda *a: None)
+    return res, hw.writes, cfg
+
+
+@pytest.mark.parametrize("envelope", [(-0.6, 6.0), (-1.0, 1.00008)])
+def test_a_hostile_controller_never_gets_past_the_envelope_after_the_dac(tmp_path, envelope):
+    res, writes, cfg = track_on_mock(tmp_path, BangBang, envelope_v=envelope)
+    assert res.status.startswith("aborted: ")  # a watchdog (saturation, following error) ends it
+    assert_ao_log_safe(writes, cfg)
+    lsb = 20.0 / 65535
+    assert writes.min() < envelope[0] + lsb and writes.max() > envelope[1] - lsb  # it was pushed to both limits
+
+
+ITEM_1 = pytest.mark.xfail(reason="issue 15 item 1 (h12): the start-up ramp is planned before it is written, "
+                                  "so the guard's last value runs ahead of the output", strict=False)
+
+
+@pytest.mark.parametrize("reference, device", [
+    pytest.param({"offset_um": 30.0, "trip_um": 60.0}, {}, marks=ITEM_1, id="offset-ref"),
+    pytest.param({}, {"safe_v": 5.0}, marks=ITEM_1, id="safe-5V"),
+    pytest.param({"offset_um": 10.0, "trip_um": 40.0}, {"envelope_v": (-1.0, 6.0), "safe_v": 2.0},
+                 id="envelope-1-6"),
+    pytest.param({}, {"envelope_v": (-1.0, 6.0)}, id="envelope-only"),
+])
+def test_track_sessions_stay_in_limits_and_end_safe(tmp_path, reference, device):
+    res, writes, cfg = track_on_mock(tmp_path, reference=reference, **device)
+    assert_ao_log_safe(writes, cfg)
