@@ -129,7 +129,8 @@ def writer_trial(seed: int, tmp: Path) -> tuple[bool, str]:
         problems.append(f"kept {kept}, fsynced {flushed}, whole in journal {left}, committed {committed}")
     if not all(_same_bits(g[k], record[:kept, i]) for i, k in enumerate(names)):
         problems.append("recovered samples differ from the record")
-    if data["__status__"] != RECOVERED or again.samples != rec.samples or jp.exists():
+    if data["__status__"] != RECOVERED or again.samples != rec.samples or jp.exists() \
+            or Path(str(path) + ".tmp").exists():
         problems.append(f"status {data['__status__']!r}, second recovery {again.samples}")
     line = f"writer seed {seed}: killed at >= {kill_rows} samples; kept {kept} (fsynced {flushed})"
     return not problems, line + ("; " + "; ".join(problems) if problems else "")

@@ -200,6 +200,78 @@ def read_columns(path: Path, names=None) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
 
 
+class H5Builder:
+    """The documented ``traces.h5`` under construction as ``out`` + ``.tmp``, renamed into place by :meth:`finish`.
+
+    Never trusted before :meth:`finish`: a kill leaves the old ``out`` (and the
+    journal, from which :func:`write_h5` rebuilds it).
+
+    Parameters
+    ----------
+    out : Path
+    meta : JournalMeta
+    """
+
+    def __init__(self, out: Path, meta: JournalMeta):
+        import h5py
+
+        from piezoctl.io.traces import LONG_NAMES, stamp_provenance
+
+        self.out, self.tmp = Path(out), Path(str(out) + ".tmp")
+        self.tmp.unlink(missing_ok=True)
+        self.f = h5py.File(self.tmp, "w")
+        stamp_provenance(self.f, config_yaml=meta.config_yaml, kind=meta.kind, status="running")
+        self.g = self.f.create_group("runs").create_group(meta.group)
+        for k, v in meta.attrs.items():
+            self.g.attrs[k] = "none" if v is None else v
+        self.ds = []
+        for name, units in meta.columns:
+            d = self.g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(H5_CHUNK,), dtype="f8", **H5_OPTS)
+            d.attrs["units"], d.attrs["long_name"] = units, LONG_NAMES.get(name, name)
+            self.ds.append(d)
+        self.ds[0].make_scale("t")
+        for d in self.ds[1:]:
+            d.dims[0].attach_scale(self.ds[0])
+        self.n = 0
+
+    def append(self, rows: np.ndarray) -> None:
+        """Append samples ``rows`` (m, n_cols), columns in the journal's order."""
+        m = rows.shape[0]
+        for i, d in enumerate(self.ds):
+            d.resize((self.n + m,))
+            d[self.n:] = rows[:, i]
+        self.n += m
+
+    def sync(self) -> None:
+        """Flush HDF5's buffers and fsync the temporary file."""
+        self.f.flush()
+        os.fsync(self.f.id.get_vfd_handle())
+
+    def finish(self, status: str, attrs: dict | None = None, extras=()) -> int:
+        """Write ``attrs``, ``extras`` and ``status``, fsync, rename over ``out``; the samples written."""
+        for k, v in (attrs or {}).items():
+            self.g.attrs[k] = "none" if v is None else v
+        for name, data, units, long_name in extras:
+            e = self.g.create_dataset(name, data=np.asarray(data, dtype=float), **H5_OPTS)
+            e.attrs["units"], e.attrs["long_name"] = units, long_name
+        self.g.attrs["samples_flushed"] = self.n
+        self.g.attrs["status"] = status
+        self.f.attrs["status"] = status
+        self.f.flush()
+        os.fsync(self.f.id.get_vfd_handle())
+        self.f.close()
+        os.replace(self.tmp, self.out)
+        fsync_dir(self.out.parent)
+        return self.n
+
+    def abandon(self) -> None:
+        """Close and remove the temporary file."""
+        try:
+            self.f.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+
+
 def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None, extras=()) -> int:
     """Make the documented ``traces.h5`` at ``out`` from the journal, atomically.
 
@@ -221,41 +293,12 @@ def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None
     int
         Samples written (the journal's valid prefix).
     """
-    import h5py
-
-    from piezoctl.io.traces import LONG_NAMES, stamp_provenance
-
     meta, _ = read_meta(journal)
-    tmp = Path(str(out) + ".tmp")
-    tmp.unlink(missing_ok=True)
-    n = 0
-    with h5py.File(tmp, "w") as f:
-        stamp_provenance(f, config_yaml=meta.config_yaml, kind=meta.kind, status=status)
-        g = f.create_group("runs").create_group(meta.group)
-        for k, v in {**meta.attrs, **(attrs or {})}.items():
-            g.attrs[k] = "none" if v is None else v
-        ds = {}
-        for name, units in meta.columns:
-            d = g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(H5_CHUNK,), dtype="f8", **H5_OPTS)
-            d.attrs["units"], d.attrs["long_name"] = units, LONG_NAMES.get(name, name)
-            ds[name] = d
-        ds["t"].make_scale("t")
-        for name, d in ds.items():
-            if name != "t":
-                d.dims[0].attach_scale(ds["t"])
-        for b in read_blocks(journal):
-            m = b.shape[0]
-            for i, d in enumerate(ds.values()):
-                d.resize((n + m,))
-                d[n:] = b[:, i]
-            n += m
-        for name, data, units, long_name in extras:
-            e = g.create_dataset(name, data=np.asarray(data, dtype=float), **H5_OPTS)
-            e.attrs["units"], e.attrs["long_name"] = units, long_name
-        g.attrs["samples_flushed"] = n
-        g.attrs["status"] = status
-        f.flush()
-        os.fsync(f.id.get_vfd_handle())
-    os.replace(tmp, out)
-    fsync_dir(Path(out).parent)
-    return n
+    b = H5Builder(out, meta)
+    try:
+        for rows in read_blocks(journal):
+            b.append(rows)
+        return b.finish(status, attrs, extras)
+    except BaseException:
+        b.abandon()
+        raise

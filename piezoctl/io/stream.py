@@ -25,6 +25,7 @@ holds every block written before it (a torn last block is dropped), and
 
 from __future__ import annotations
 
+import contextlib
 import mmap
 import os
 import threading
@@ -36,13 +37,24 @@ import h5py
 import numpy as np
 
 from piezoctl.errors import DataError
-from piezoctl.io.journal import JournalMeta, JournalWriter, fsync_dir, journal_path, read_blocks, read_columns, write_h5
+from piezoctl.io.journal import (
+    H5Builder,
+    JournalMeta,
+    JournalWriter,
+    fsync_dir,
+    journal_path,
+    read_blocks,
+    read_columns,
+    write_h5,
+)
 
 #: Header slots of the shared ring (float64).
 H_N, H_WRITTEN, H_LAST_U, H_PHASE, H_BEAT, H_OVERRUNS, H_RAMP_N = range(7)
 N_HEADER = 8
 FLUSH_PERIOD_S = 0.05
 RECOVERED = "interrupted: recovered"
+#: The file to be is fsynced every this many journal fsyncs (~1 s), so that the close has little left to do.
+SHADOW_SYNC_EVERY = 20
 
 
 class SharedRing:
@@ -143,19 +155,39 @@ class TraceStream:
         self.extras: list = []
         self.n = 0
         self.ds = _JournalColumns(self)
-        write_h5(self.journal.path, self.path, status="running")
+        write_h5(self.journal.path, self.path, status="running")  # the skeleton
+        self.shadow: H5Builder | None = H5Builder(self.path, meta)  # the final file, grown as we go
+        self._syncs = 0
 
     def append(self, block: dict) -> None:
-        """Append equal-length arrays, one per column."""
+        """Append equal-length arrays, one per column: to the journal, then to the file to be."""
         m = len(block["t"])
         if m == 0:
             return
-        self.journal.append(np.column_stack([np.asarray(block[k], dtype=float) for k in self.names]))
+        rows = np.column_stack([np.asarray(block[k], dtype=float) for k in self.names])
+        self.journal.append(rows)
         self.n += m
+        if self.shadow is not None:
+            try:
+                self.shadow.append(rows)
+            except Exception:  # the close then rebuilds the file from the journal
+                self._drop_shadow()
+
+    def _drop_shadow(self) -> None:
+        shadow, self.shadow = self.shadow, None
+        if shadow is not None:
+            with contextlib.suppress(Exception):
+                shadow.abandon()
 
     def sync(self) -> None:
-        """fsync the journal: every sample appended so far is on disk."""
+        """fsync the journal (every sample appended so far is on disk), then the file to be (less to do at close)."""
         self.journal.sync()
+        self._syncs += 1
+        if self.shadow is not None and self._syncs % SHADOW_SYNC_EVERY == 0:
+            try:
+                self.shadow.sync()
+            except Exception:
+                self._drop_shadow()
 
     def write_extra(self, name: str, data: np.ndarray, units: str, long_name: str) -> None:
         """A dataset outside the time base (e.g. the shutdown ramp), written at :meth:`close`."""
@@ -172,6 +204,13 @@ class TraceStream:
         self.journal.close()
         final = {k: ("none" if v is None else v) for k, v in (attrs or {}).items()}
         try:
+            if self.shadow is not None and self.shadow.n == self.n:
+                try:
+                    self.shadow.finish("running", final, self.extras)
+                    return
+                except Exception:
+                    self._drop_shadow()
+            self._drop_shadow()
             write_h5(self.journal.path, self.path, status="running", attrs=final, extras=self.extras)
         except OSError as exc:
             raise DataError(f"{self.path}: cannot write the trace file ({exc}); the samples are kept in "
