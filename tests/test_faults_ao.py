@@ -9,6 +9,7 @@ envelope.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -222,3 +223,82 @@ ITEM_1 = pytest.mark.xfail(reason="issue 15 item 1 (h12): the start-up ramp is p
 def test_track_sessions_stay_in_limits_and_end_safe(tmp_path, reference, device):
     res, writes, cfg = track_on_mock(tmp_path, reference=reference, **device)
     assert_ao_log_safe(writes, cfg)
+
+
+# -- the comedi card, through a stand-in for comedilib -----------------------------------------
+
+class FakeComedilib:
+    """The few comedilib calls ComediDevice makes, on a 16-bit ±10 V AO and AI; logs every AO code."""
+
+    COMEDI_SUBD_AI, COMEDI_SUBD_AO, COMEDI_OOR_NUMBER, AREF_GROUND, UNIT_volt = 1, 2, 0, 0, 0
+
+    class comedi_range:  # noqa: N801 - comedilib's name
+        min, max, unit = -10.0, 10.0, 0
+
+    def __init__(self):
+        self.codes: list[int] = []
+        self.x = 0.0
+
+    def comedi_open(self, path):
+        return object()
+
+    def comedi_close(self, h):
+        return 0
+
+    def comedi_get_board_name(self, h):
+        return "pci-1716 (stand-in)"
+
+    def comedi_get_subdevice_type(self, h, subd):
+        return self.COMEDI_SUBD_AI if subd == 0 else self.COMEDI_SUBD_AO
+
+    def comedi_get_n_channels(self, h, subd):
+        return 16
+
+    def comedi_get_maxdata(self, h, subd, chan):
+        return 65535
+
+    def comedi_get_range(self, h, subd, chan, rng):
+        return self.comedi_range()
+
+    def comedi_set_global_oor_behavior(self, b):
+        return 0
+
+    def comedi_to_phys(self, code, rng, maxdata):  # comedilib's own formula
+        return code / maxdata * (rng.max - rng.min) + rng.min
+
+    def comedi_from_phys(self, v, rng, maxdata):
+        s = (v - rng.min) / (rng.max - rng.min) * maxdata
+        return 0 if s < 0 else maxdata if s > maxdata else int(math.floor(s + 0.5))
+
+    def comedi_get_cmd_generic_timed(self, *a):
+        return -1  # no timed acquisition: the drive paces on the clock
+
+    def comedi_data_write(self, h, subd, chan, rng, aref, code):
+        self.codes.append(int(code))
+        self.x = self.comedi_to_phys(code, self.comedi_range(), 65535)  # a sensor that follows u
+        return 1
+
+    def comedi_data_read(self, h, subd, chan, rng, aref):
+        return 1, self.comedi_from_phys(self.x * 0.5, self.comedi_range(), 65535)
+
+    def comedi_errno(self):
+        return 0
+
+    def comedi_strerror(self, e):
+        return "stand-in error"
+
+
+def test_comedi_open_loop_drive_obeys_the_limits_in_card_codes(tmp_path, monkeypatch):
+    from piezoctl.devices import comedi
+
+    fake = FakeComedilib()
+    monkeypatch.setattr(comedi, "import_comedi", lambda: fake)
+    card = tmp_path / "comedi0"
+    card.touch()
+    cfg = fast_cfg(envelope_v=(-0.6, 6.0), safe_v=2.5, slew_v_per_s=2000.0, ramp_v_per_s=1000.0)
+    dev = comedi.ComediDevice(cfg, str(card))
+    u = np.where(np.arange(1500) % 300 < 150, 9.0, -9.0)  # beyond both limits, steps of 18 V
+    run = drive_open_loop(dev, u, guard_limits(cfg, dev))
+    volts = np.array([fake.comedi_to_phys(c, fake.comedi_range(), 65535) for c in fake.codes])
+    assert_ao_log_safe(volts, cfg)
+    assert run.clamped_n == u.size and volts.min() < -0.6 + 20 / 65535
