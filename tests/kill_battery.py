@@ -209,6 +209,8 @@ def session_trial(seed: int, tmp: Path) -> tuple[bool, str]:
     u_out = data[f"runs/{g}/u_out"]
     if kept and not _is_run_of(u_out, ao):
         problems.append("u_out is not a run of the AO log")
+    if ao.size < 2 or abs(ao[-1]) > 20.0 / 65535 or np.abs(np.diff(ao)).max() > 1e4 * 1e-4:
+        problems.append(f"the AO log does not end at the safe 0 V within the slew limit (last {ao[-1]:.6f} V)")
     if data["__status__"] != RECOVERED:
         problems.append(f"status {data['__status__']!r}")
     line = f"session seed {seed}: killed at >= {kill_rows} samples; kept {kept}"
