@@ -302,3 +302,17 @@ def test_comedi_open_loop_drive_obeys_the_limits_in_card_codes(tmp_path, monkeyp
     volts = np.array([fake.comedi_to_phys(c, fake.comedi_range(), 65535) for c in fake.codes])
     assert_ao_log_safe(volts, cfg)
     assert run.clamped_n == u.size and volts.min() < -0.6 + 20 / 65535
+
+
+@pytest.mark.parametrize("at", [0, 700])
+def test_a_non_finite_waveform_is_refused_before_anything_is_written(tmp_path, at):
+    from piezoctl.devices.guard import OutputFault
+
+    cfg = fast_cfg(safe_v=1.0)
+    hw = MockHardware(str(tmp_path / "ao"))
+    u = np.full(1000, 3.0)
+    u[at] = np.nan  # a NaN first sample used to aim the ramp in at the envelope's low end
+    dev = MockDevice(cfg, (), hw)
+    with pytest.raises(OutputFault, match="not finite; nothing written"):
+        drive_open_loop(dev, u, guard_limits(cfg, dev))
+    assert hw.writes.size == 0

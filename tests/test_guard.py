@@ -170,3 +170,10 @@ def test_vectorised_guard_refuses_non_finite_and_commits_nothing():
     with pytest.raises(OutputFault, match="sample 2"):
         g.apply([1.0, 2.0, float("inf")])
     assert g.last_v == 2.0
+
+
+def test_a_ramp_to_a_non_finite_target_is_refused():
+    g = OutputGuard(LIM, last_v=2.0, dac=PCI1716)
+    with pytest.raises(OutputFault, match="ramp target nan V is not finite"):
+        next(g.ramp(float("nan")))
+    assert g.last_v == OutputGuard(LIM, last_v=2.0, dac=PCI1716).last_v

@@ -112,6 +112,9 @@ def drive_open_loop(device: Device, u_cmd_v: np.ndarray, limits: GuardLimits) ->
     """
     u = np.ascontiguousarray(u_cmd_v, dtype=float).ravel()
     guard = OutputGuard(limits, dac=device.ao_codes)
+    bad = np.flatnonzero(~np.isfinite(u))
+    if bad.size:  # refused before the device is touched
+        raise OutputFault(f"open-loop waveform u = {u[bad[0]]} V at sample {bad[0]} is not finite; nothing written")
     device.open()
     try:
         if isinstance(device, SimDevice):

@@ -315,7 +315,14 @@ class OutputGuard:
         value is committed as it is yielded, so write it before pulling the
         next (and restore ``last_v`` if the write failed).  The last value
         yielded is the target (its code).
+
+        Raises
+        ------
+        OutputFault
+            ``target_v`` is not finite (nothing is let out).
         """
+        if not math.isfinite(target_v):
+            raise OutputFault(f"ramp target {target_v} V is not finite; held {self._v:.3f} V")
         self.clamped = False
         if self.dac is None:
             target = min(max(float(target_v), self.lo), self.hi)
