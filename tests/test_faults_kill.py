@@ -144,3 +144,20 @@ def test_blocks_are_bounded_and_checksummed(tmp_path):
     raw[-1] ^= 1  # the last payload byte: the second block's CRC fails, the first stands
     journal_path(path).write_bytes(bytes(raw))
     assert [b.shape[0] for b in read_blocks(journal_path(path))] == [MAX_BLOCK_ROWS]
+
+
+def test_columns_take_attributes_and_read_like_datasets(tmp_path):
+    """What the supervisor does with ``stream.ds``: long names set after creation, samples read back."""
+    path = tmp_path / "traces.h5"
+    s = TraceStream(path, "run", COLUMNS, {}, "x: 1\n")
+    s.ds["x"].attrs["long_name"] = "sensor position, calibrated"
+    r = np.arange(20.0).reshape(10, 2).repeat(4, axis=1)[:, : len(COLUMNS)]
+    s.append({k: r[:, i] for i, (k, _u) in enumerate(COLUMNS)})
+    assert np.array_equal(s.ds["x"][()], r[:, 2]) and np.array_equal(np.asarray(s.ds["u"]), r[:, 4])
+    assert s.f.id.get_vfd_handle() >= 0  # the file a forked loop process closes its descriptor of
+    s._drop_shadow()  # e.g. a write error of the file to be: the close rebuilds from the journal
+    s.close({})
+    mark_status(path, "completed")
+    with h5py.File(path) as f:
+        assert f["runs/run/x"].attrs["long_name"] == "sensor position, calibrated"
+        assert np.array_equal(f["runs/run/x"][()], r[:, 2]) and f.attrs["status"] == "completed"

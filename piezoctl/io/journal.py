@@ -272,7 +272,8 @@ class H5Builder:
             self.tmp.unlink(missing_ok=True)
 
 
-def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None, extras=()) -> int:
+def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None, extras=(),
+             col_attrs: dict | None = None) -> int:
     """Make the documented ``traces.h5`` at ``out`` from the journal, atomically.
 
     The file is written as ``out`` + ``.tmp``, fsynced and renamed over
@@ -287,6 +288,8 @@ def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None
         Run-group attributes added to the journal's.
     extras : iterable of (name, data, units, long_name)
         Datasets outside the time base.
+    col_attrs : dict, optional
+        Column name → dataset attributes to set.
 
     Returns
     -------
@@ -296,6 +299,10 @@ def write_h5(journal: Path, out: Path, *, status: str, attrs: dict | None = None
     meta, _ = read_meta(journal)
     b = H5Builder(out, meta)
     try:
+        names = [c for c, _u in meta.columns]
+        for name, kv in (col_attrs or {}).items():
+            for k, v in kv.items():
+                b.ds[names.index(name)].attrs[k] = v
         for rows in read_blocks(journal):
             b.append(rows)
         return b.finish(status, attrs, extras)

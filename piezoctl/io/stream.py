@@ -29,7 +29,7 @@ import contextlib
 import mmap
 import os
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,16 +96,62 @@ class SharedRing:
             self.header[H_RAMP_N] = n + 1
 
 
+class _Column:
+    """One column of a :class:`TraceStream`: ``col[()]`` reads its samples from the journal,
+    ``col.attrs[k] = v`` sets a dataset attribute of the final file."""
+
+    def __init__(self, stream: TraceStream, name: str):
+        self.stream, self.name = stream, name
+        self.attrs = _ColumnAttrs(stream, name)
+
+    def __getitem__(self, key):
+        return read_columns(self.stream.journal.path, [self.name])[self.name][key]
+
+    def __array__(self, dtype=None, copy=None):
+        a = self[()]
+        return a if dtype is None else a.astype(dtype)
+
+
+class _ColumnAttrs(MutableMapping):
+    """Dataset attributes of one column, kept for the final file (and set on the file to be)."""
+
+    def __init__(self, stream: TraceStream, name: str):
+        self.stream, self.name = stream, name
+
+    def _own(self) -> dict:
+        return self.stream.col_attrs.setdefault(self.name, {})
+
+    def __getitem__(self, k):
+        return self._own()[k]
+
+    def __setitem__(self, k, v) -> None:
+        self._own()[k] = v
+        if self.stream.shadow is not None:
+            try:
+                self.stream.shadow.ds[self.stream.names.index(self.name)].attrs[k] = v
+            except Exception:
+                self.stream._drop_shadow()
+
+    def __delitem__(self, k) -> None:
+        del self._own()[k]
+
+    def __iter__(self):
+        return iter(self._own())
+
+    def __len__(self) -> int:
+        return len(self._own())
+
+
 class _JournalColumns(Mapping):
-    """The journal's samples by column name, read when asked (``stream.ds["e"][()]``)."""
+    """The columns of a :class:`TraceStream` by name (``stream.ds["e"][()]``, ``stream.ds["e"].attrs``)."""
 
     def __init__(self, stream: TraceStream):
         self.stream = stream
 
-    def __getitem__(self, name: str) -> np.ndarray:
+    def __getitem__(self, name: str) -> _Column:
         if name not in self.stream.names:
             raise KeyError(name)
-        return read_columns(self.stream.journal.path, [name])[name]
+        return _Column(self.stream, name)
 
     def __iter__(self):
         return iter(self.stream.names)
@@ -158,6 +204,14 @@ class TraceStream:
         write_h5(self.journal.path, self.path, status="running")  # the skeleton
         self.shadow: H5Builder | None = H5Builder(self.path, meta)  # the final file, grown as we go
         self._syncs = 0
+        self.col_attrs: dict[str, dict] = {}
+
+    @property
+    def f(self):
+        """The h5py file being grown (a forked loop process closes its descriptor); ValueError when none."""
+        if self.shadow is None:
+            raise ValueError(f"{self.path}: no HDF5 file open while streaming (journal only)")
+        return self.shadow.f
 
     def append(self, block: dict) -> None:
         """Append equal-length arrays, one per column: to the journal, then to the file to be."""
@@ -211,7 +265,8 @@ class TraceStream:
                 except Exception:
                     self._drop_shadow()
             self._drop_shadow()
-            write_h5(self.journal.path, self.path, status="running", attrs=final, extras=self.extras)
+            write_h5(self.journal.path, self.path, status="running", attrs=final, extras=self.extras,
+                     col_attrs=self.col_attrs)
         except OSError as exc:
             raise DataError(f"{self.path}: cannot write the trace file ({exc}); the samples are kept in "
                             f"{self.journal.path} (piezoctl recover {self.path.parent})") from None
