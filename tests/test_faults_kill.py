@@ -93,6 +93,7 @@ def test_recover_rebuilds_marks_and_is_idempotent(tmp_path):
         assert f.attrs["status"] == g.attrs["status"] == RECOVERED and g.attrs["a_v"] == 1.5
         for i, (k, units) in enumerate(COLUMNS):
             assert np.array_equal(g[k][()].view("u8"), record[:, i].view("u8")) and g[k].attrs["units"] == units
+            assert g[k].fletcher32 and g[k].compression == "gzip"  # checksummed chunks: damage reads as an error
     assert not journal_path(path).exists()
     before = path.read_bytes()
     r2 = runner.invoke(app, ["recover", str(path.parent)])

@@ -40,7 +40,7 @@ BLOCK_MAGIC = 0x4B4C4250
 #: Most rows in one block (a block is written with one ``write``).
 MAX_BLOCK_ROWS = 4096
 #: The ``traces.h5`` layout while and after streaming.
-H5_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+H5_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True, fletcher32=True)  # checksummed chunks
 H5_CHUNK = 4096
 
 
