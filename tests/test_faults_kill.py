@@ -162,3 +162,19 @@ def test_columns_take_attributes_and_read_like_datasets(tmp_path):
     with h5py.File(path) as f:
         assert f["runs/run/x"].attrs["long_name"] == "sensor position, calibrated"
         assert np.array_equal(f["runs/run/x"][()], r[:, 2]) and f.attrs["status"] == "completed"
+
+
+def test_killed_after_the_close_before_the_final_status_keeps_extras(tmp_path):
+    path = tmp_path / "traces.h5"
+    s = TraceStream(path, "run", COLUMNS, {}, "x: 1\n")
+    r = np.ones((50, len(COLUMNS)))
+    s.append({k: r[:, i] for i, (k, _u) in enumerate(COLUMNS)})
+    s.write_extra("ramp_out_u", np.linspace(1, 0, 5), "V", "shutdown ramp outputs")
+    s.close({"reason": "completed"})  # ... and killed here, before mark_status
+    rec = recover_run(path)
+    assert rec.action == "closed before the kill; marked" and rec.samples == {"run": 50}
+    assert not journal_path(path).exists()
+    with h5py.File(path) as f:
+        g = f["runs/run"]
+        assert f.attrs["status"] == g.attrs["status"] == RECOVERED and g["ramp_out_u"].shape == (5,)
+        assert g.attrs["reason"] == "completed"

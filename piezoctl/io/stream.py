@@ -383,8 +383,19 @@ def recover_run(path: Path) -> Recovery:
     jp = journal_path(path)
     action = "nothing to do"
     try:
-        if jp.exists() and _final_and_whole(path, jp):
-            jp.unlink()  # killed between marking the final status and removing the journal
+        state = _whole_state(path, jp) if jp.exists() else None
+        if state == "final":  # killed between marking the final status and removing the journal
+            jp.unlink()
+        elif state == "closed":  # killed after the close, before the final status: keep its extras
+            with h5py.File(path, "r+") as f:
+                for g in f["runs"].values():
+                    g.attrs["status"] = RECOVERED
+                f.attrs["status"] = RECOVERED
+                f.flush()
+                os.fsync(f.id.get_vfd_handle())
+            jp.unlink()
+            fsync_dir(path.parent)
+            action = "closed before the kill; marked"
         elif jp.exists():
             write_h5(jp, path, status=RECOVERED)
             jp.unlink()
@@ -410,19 +421,20 @@ def recover_run(path: Path) -> Recovery:
     return Recovery(path, samples, t_last, action, status)
 
 
-def _final_and_whole(path: Path, journal: Path) -> bool:
-    """Whether ``path`` opens, has a final status and holds every sample of ``journal``."""
+def _whole_state(path: Path, journal: Path) -> str | None:
+    """``final`` or ``closed`` when ``path`` opens and holds every sample of ``journal``
+    (with a final status, or still ``running``), else None (rebuild it)."""
     try:
         with h5py.File(path, "r") as f:
-            if str(f.attrs.get("status", "running")) == "running":
-                return False
+            final = str(f.attrs.get("status", "running")) != "running"
             n = {int(g.attrs.get("samples_flushed", -1)) for g in f["runs"].values()}
     except (OSError, KeyError):
-        return False
+        return None
     try:
-        return n == {sum(b.shape[0] for b in read_blocks(journal))}
+        whole = n == {sum(b.shape[0] for b in read_blocks(journal))}
     except DataError:
-        return True  # the journal is damaged; the final file is the record
+        whole = final  # a damaged journal: a final file is the record
+    return ("final" if final else "closed") if whole else None
 
 
 def recover(path: Path) -> dict:
