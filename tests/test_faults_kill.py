@@ -178,3 +178,14 @@ def test_killed_after_the_close_before_the_final_status_keeps_extras(tmp_path):
         g = f["runs/run"]
         assert f.attrs["status"] == g.attrs["status"] == RECOVERED and g["ramp_out_u"].shape == (5,)
         assert g.attrs["reason"] == "completed"
+
+
+def test_recover_refuses_a_journal_a_live_session_still_writes(tmp_path):
+    path = tmp_path / "run" / "traces.h5"
+    path.parent.mkdir()
+    s = TraceStream(path, "run", COLUMNS, {}, "x: 1\n")
+    r = runner.invoke(app, ["recover", str(path.parent)])
+    assert r.exit_code == 1 and "still writing it" in r.output
+    assert read_status(path) == "running" and journal_path(path).exists()  # untouched
+    s.journal.close()  # the session's processes ended
+    assert recover_run(path).status == RECOVERED

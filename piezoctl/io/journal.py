@@ -21,6 +21,7 @@ Layout (little-endian):
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import struct
@@ -114,6 +115,7 @@ class JournalWriter:
         self.path, self.meta = Path(path), meta
         self.n_cols = len(meta.columns)
         self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held while a process of the session lives
         self.n = 0
         _write_all(self.fd, meta.encode())
         self.sync()
@@ -141,6 +143,27 @@ class JournalWriter:
             self.sync()
             os.close(self.fd)
             self.fd = -1
+
+
+def lock_for_recovery(path: Path) -> int:
+    """Take the journal's lock (a file descriptor to close when done).
+
+    Raises
+    ------
+    DataError
+        A process of the session (the supervisor, or its loop process ramping
+        out) still holds the journal.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError as exc:
+        raise DataError(f"{path}: cannot open the journal ({exc.strerror or exc})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise DataError(f"{path}: the session is still writing it; recover once its processes have ended") from None
+    return fd
 
 
 def read_meta(path: Path) -> tuple[JournalMeta, int]:

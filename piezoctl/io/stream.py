@@ -43,6 +43,7 @@ from piezoctl.io.journal import (
     JournalWriter,
     fsync_dir,
     journal_path,
+    lock_for_recovery,
     read_blocks,
     read_columns,
     write_h5,
@@ -382,7 +383,9 @@ def recover_run(path: Path) -> Recovery:
     path = Path(path)
     jp = journal_path(path)
     action = "nothing to do"
+    lock = lock_for_recovery(jp) if jp.exists() else -1
     try:
+        Path(str(path) + ".tmp").unlink(missing_ok=True)  # the dead session's file to be: never trusted
         state = _whole_state(path, jp) if jp.exists() else None
         if state == "final":  # killed between marking the final status and removing the journal
             jp.unlink()
@@ -418,6 +421,9 @@ def recover_run(path: Path) -> Recovery:
             status = str(f.attrs.get("status", "unknown"))
     except OSError as exc:
         raise DataError(f"{path}: cannot open the trace file for recovery ({exc})") from None
+    finally:
+        if lock >= 0:
+            os.close(lock)
     return Recovery(path, samples, t_last, action, status)
 
 
