@@ -1,40 +1,61 @@
-"""Streaming a session's trace to HDF5 while it runs, so that no acquired sample is lost.
+"""Streaming a session's trace to disk while it runs, so that no acquired sample is lost.
 
 The loop (in its own process) writes each sample into a :class:`SharedRing`
 and bumps a committed counter; a writer thread of the supervisor process
-(:class:`StreamWriter`) appends what is committed to ``traces.h5`` at least
-every 0.1 s, then flushes the file and fsyncs it.  The loop never touches
-the file.
+(:class:`StreamWriter`) appends what is committed to the append-only journal
+``traces.journal`` (:mod:`piezoctl.io.journal`: checksummed blocks, never
+rewritten) at least every 0.1 s, then fsyncs it.  The loop never touches a
+file.  ``traces.h5`` is a skeleton (status ``running``, no samples) while the
+session runs; at the close it is written whole from the journal under a
+temporary name and renamed into place (:meth:`TraceStream.close`).
 
-File status (root and run-group attribute ``status``): ``running`` while the
-session runs; ``completed``, ``aborted: <reason>`` or ``interrupted`` (the signal in ``stop_signal``)
-written only after the file was closed cleanly (:func:`mark_status`).
+File status (root and run-group attribute ``status``): ``running`` until the
+session's end is on disk; ``completed``, ``aborted: <reason>`` or
+``interrupted`` (the signal in ``stop_signal``) written after the file was
+closed cleanly (:func:`mark_status`, which then removes the journal).
 
-Recovery of a file left by a killed session (status still ``running``): the
-attribute ``samples_flushed`` of the run group counts the samples known to be
-on disk; :func:`recover` trims every dataset to it and sets the status to
-``interrupted: recovered``.  Datasets are contiguous in time, so the file
-opens with plain h5py (no SWMR, no ``h5clear``).
+Recovery of a run left by a killed session (``piezoctl recover RUN_DIR``,
+:func:`recover_run`): a journal still there means the session never
+finished; ``traces.h5`` is rebuilt from the journal's whole blocks, every
+sample bit for bit as the loop recorded it, status ``interrupted:
+recovered``.  Crash consistent by construction: at any instant the journal
+holds every block written before it (a torn last block is dropped), and
+``traces.h5`` is either the old file or the new one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import mmap
 import os
 import threading
+from collections.abc import Mapping, MutableMapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from piezoctl.errors import DataError
-from piezoctl.io.traces import LONG_NAMES, stamp_provenance
+from piezoctl.io.journal import (
+    H5Builder,
+    JournalMeta,
+    JournalWriter,
+    fsync_dir,
+    journal_path,
+    lock_for_recovery,
+    read_blocks,
+    read_columns,
+    write_h5,
+)
 
 #: Header slots of the shared ring (float64).
 H_N, H_WRITTEN, H_LAST_U, H_PHASE, H_BEAT, H_OVERRUNS, H_RAMP_N = range(7)
 N_HEADER = 8
 FLUSH_PERIOD_S = 0.05
-_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+RECOVERED = "interrupted: recovered"
+#: The file to be is fsynced every this many journal fsyncs (~1 s), so that the close has little left to do.
+SHADOW_SYNC_EVERY = 20
 
 
 class SharedRing:
@@ -76,13 +97,83 @@ class SharedRing:
             self.header[H_RAMP_N] = n + 1
 
 
+class _Column:
+    """One column of a :class:`TraceStream`: ``col[()]`` reads its samples from the journal,
+    ``col.attrs[k] = v`` sets a dataset attribute of the final file."""
+
+    def __init__(self, stream: TraceStream, name: str):
+        self.stream, self.name = stream, name
+        self.attrs = _ColumnAttrs(stream, name)
+
+    def __getitem__(self, key):
+        return read_columns(self.stream.journal.path, [self.name])[self.name][key]
+
+    def __array__(self, dtype=None, copy=None):
+        a = self[()]
+        return a if dtype is None else a.astype(dtype)
+
+
+class _ColumnAttrs(MutableMapping):
+    """Dataset attributes of one column, kept for the final file (and set on the file to be)."""
+
+    def __init__(self, stream: TraceStream, name: str):
+        self.stream, self.name = stream, name
+
+    def _own(self) -> dict:
+        return self.stream.col_attrs.setdefault(self.name, {})
+
+    def __getitem__(self, k):
+        return self._own()[k]
+
+    def __setitem__(self, k, v) -> None:
+        self._own()[k] = v
+        if self.stream.shadow is not None:
+            try:
+                self.stream.shadow.ds[self.stream.names.index(self.name)].attrs[k] = v
+            except Exception:
+                self.stream._drop_shadow()
+
+    def __delitem__(self, k) -> None:
+        del self._own()[k]
+
+    def __iter__(self):
+        return iter(self._own())
+
+    def __len__(self) -> int:
+        return len(self._own())
+
+
+class _JournalColumns(Mapping):
+    """The columns of a :class:`TraceStream` by name (``stream.ds["e"][()]``, ``stream.ds["e"].attrs``)."""
+
+    def __init__(self, stream: TraceStream):
+        self.stream = stream
+
+    def __getitem__(self, name: str) -> _Column:
+        if name not in self.stream.names:
+            raise KeyError(name)
+        return _Column(self.stream, name)
+
+    def __iter__(self):
+        return iter(self.stream.names)
+
+    def __len__(self) -> int:
+        return len(self.stream.names)
+
+
 class TraceStream:
-    """An HDF5 trace file grown block by block.
+    """A session's trace, streamed to an append-only journal and made into ``traces.h5`` at close.
+
+    At creation ``traces.journal`` gets its header and ``traces.h5`` a
+    skeleton (no samples, status ``running``); :meth:`append` adds samples to
+    the journal only; :meth:`close` writes the whole ``traces.h5`` from the
+    journal under a temporary name and renames it into place.  The journal is
+    removed by :func:`mark_status`, once the final status is on disk.
 
     Parameters
     ----------
     path : Path
-        File to create (must not exist).
+        Trace file to create (must not exist, nor its journal).
     group : str
         Run name, the group ``/runs/<group>``.
     columns : sequence of (name, units)
@@ -91,58 +182,95 @@ class TraceStream:
         Run-group attributes.
     config_yaml : str
         Resolved config, stored as a root attribute.
+
+    Attributes
+    ----------
+    n : int
+        Samples appended.
+    ds : mapping of str to ndarray
+        The samples in the journal, by column (read on access).
     """
 
     def __init__(self, path: Path, group: str, columns, attrs: dict, config_yaml: str, kind: str = "track"):
         self.path = Path(path)
-        self.f = h5py.File(self.path, "w-")
-        f = self.f
-        stamp_provenance(f, config_yaml=config_yaml, kind=kind, status="running")
-        self.g = f.create_group("runs").create_group(group)
-        for k, v in attrs.items():
-            self.g.attrs[k] = "none" if v is None else v
-        self.g.attrs["status"] = "running"
-        self.g.attrs["samples_flushed"] = 0
-        self.ds = {}
-        for name, units in columns:
-            ds = self.g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(4096,), dtype="f8", **_OPTS)
-            ds.attrs["units"] = units
-            ds.attrs["long_name"] = LONG_NAMES.get(name, name)
-            self.ds[name] = ds
-        self.ds["t"].make_scale("t")
-        for name, ds in self.ds.items():
-            if name != "t":
-                ds.dims[0].attach_scale(self.ds["t"])
+        if self.path.exists():
+            raise DataError(f"{self.path}: trace file already exists; refusing to overwrite it")
+        self.names = [name for name, _units in columns]
+        meta = JournalMeta(group, [(name, units) for name, units in columns],
+                           {k: ("none" if v is None else v) for k, v in attrs.items()}, config_yaml, kind)
+        self.journal = JournalWriter(journal_path(self.path), meta)
+        self.extras: list = []
         self.n = 0
-        self.sync()
+        self.ds = _JournalColumns(self)
+        write_h5(self.journal.path, self.path, status="running")  # the skeleton
+        self.shadow: H5Builder | None = H5Builder(self.path, meta)  # the final file, grown as we go
+        self._syncs = 0
+        self.col_attrs: dict[str, dict] = {}
+
+    @property
+    def f(self):
+        """The h5py file being grown (a forked loop process closes its descriptor); ValueError when none."""
+        if self.shadow is None:
+            raise ValueError(f"{self.path}: no HDF5 file open while streaming (journal only)")
+        return self.shadow.f
 
     def append(self, block: dict) -> None:
-        """Append equal-length arrays, one per column."""
+        """Append equal-length arrays, one per column: to the journal, then to the file to be."""
         m = len(block["t"])
         if m == 0:
             return
-        for name, ds in self.ds.items():
-            ds.resize((self.n + m,))
-            ds[self.n:] = block[name]
+        rows = np.column_stack([np.asarray(block[k], dtype=float) for k in self.names])
+        self.journal.append(rows)
         self.n += m
+        if self.shadow is not None:
+            try:
+                self.shadow.append(rows)
+            except Exception:  # the close then rebuilds the file from the journal
+                self._drop_shadow()
+
+    def _drop_shadow(self) -> None:
+        shadow, self.shadow = self.shadow, None
+        if shadow is not None:
+            with contextlib.suppress(Exception):
+                shadow.abandon()
 
     def sync(self) -> None:
-        """Record the sample count, flush HDF5's buffers and fsync the file."""
-        self.g.attrs["samples_flushed"] = self.n
-        self.f.flush()
-        os.fsync(self.f.id.get_vfd_handle())
+        """fsync the journal (every sample appended so far is on disk), then the file to be (less to do at close)."""
+        self.journal.sync()
+        self._syncs += 1
+        if self.shadow is not None and self._syncs % SHADOW_SYNC_EVERY == 0:
+            try:
+                self.shadow.sync()
+            except Exception:
+                self._drop_shadow()
 
     def write_extra(self, name: str, data: np.ndarray, units: str, long_name: str) -> None:
-        """A dataset outside the time base (e.g. the shutdown ramp)."""
-        ds = self.g.create_dataset(name, data=np.asarray(data, dtype=float), **_OPTS)
-        ds.attrs["units"], ds.attrs["long_name"] = units, long_name
+        """A dataset outside the time base (e.g. the shutdown ramp), written at :meth:`close`."""
+        self.extras.append((name, np.asarray(data, dtype=float), units, long_name))
 
     def close(self, attrs: dict | None = None) -> None:
-        """Write final attributes, sync and close (the status stays ``running``; see :func:`mark_status`)."""
-        for k, v in (attrs or {}).items():
-            self.g.attrs[k] = "none" if v is None else v
-        self.sync()
-        self.f.close()
+        """Close the journal and write ``traces.h5`` from it with ``attrs`` (status still ``running``).
+
+        Raises
+        ------
+        DataError
+            The file cannot be written (the journal stays, for :func:`recover`).
+        """
+        self.journal.close()
+        final = {k: ("none" if v is None else v) for k, v in (attrs or {}).items()}
+        try:
+            if self.shadow is not None and self.shadow.n == self.n:
+                try:
+                    self.shadow.finish("running", final, self.extras)
+                    return
+                except Exception:
+                    self._drop_shadow()
+            self._drop_shadow()
+            write_h5(self.journal.path, self.path, status="running", attrs=final, extras=self.extras,
+                     col_attrs=self.col_attrs)
+        except OSError as exc:
+            raise DataError(f"{self.path}: cannot write the trace file ({exc}); the samples are kept in "
+                            f"{self.journal.path} (piezoctl recover {self.path.parent})") from None
 
 
 class StreamWriter(threading.Thread):
@@ -190,50 +318,131 @@ class StreamWriter(threading.Thread):
 
 
 def mark_status(path: Path, status: str) -> None:
-    """Set the status of a cleanly closed trace file (root and every run), then fsync it."""
+    """Set the final status of a closed trace file (root and every run), fsync it, drop its journal."""
     with h5py.File(path, "r+") as f:
         f.attrs["status"] = status
         for g in f["runs"].values():
             g.attrs["status"] = status
         f.flush()
         os.fsync(f.id.get_vfd_handle())
+    journal_path(path).unlink(missing_ok=True)
+    fsync_dir(Path(path).parent)
 
 
 def read_status(path: Path) -> str:
-    """The status attribute of a trace file."""
-    with h5py.File(path, "r") as f:
-        return str(f.attrs.get("status", "unknown"))
+    """The status attribute of a trace file (``running`` while only its journal is sure)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return str(f.attrs.get("status", "unknown"))
+    except OSError:
+        if journal_path(path).exists():
+            return "running"
+        raise
 
 
-def recover(path: Path) -> dict:
-    """Make a trace file left by a killed session consistent.
+@dataclass
+class Recovery:
+    """What :func:`recover_run` did.
 
-    Trims every time-based dataset of each run to its ``samples_flushed``
-    and sets a ``running`` status to ``interrupted: recovered``.
-
-    Returns
-    -------
-    dict
+    Attributes
+    ----------
+    path : Path
+        The trace file.
+    samples : dict
         Run name → samples kept.
+    t_last_s : dict
+        Run name → time of the last sample kept, s (NaN when none).
+    action : str
+        ``rebuilt from the journal``, ``trimmed to samples_flushed`` or ``nothing to do``.
+    status : str
+        The file's status afterwards.
+    """
+
+    path: Path
+    samples: dict
+    t_last_s: dict
+    action: str
+    status: str
+
+
+def recover_run(path: Path) -> Recovery:
+    """Make a trace file left by a killed session readable and consistent (idempotent).
+
+    * A journal next to it (the session never marked its final status):
+      ``traces.h5`` is rebuilt from the journal's whole blocks, status
+      ``interrupted: recovered``, and the journal removed.
+    * No journal, status ``running`` (a file of the older in-place format):
+      every time-based dataset is trimmed to ``samples_flushed``.
+    * Otherwise nothing changes.
 
     Raises
     ------
     DataError
-        The file cannot be opened.
+        Neither a readable trace file nor a journal.
     """
-    kept = {}
+    path = Path(path)
+    jp = journal_path(path)
+    action = "nothing to do"
+    lock = lock_for_recovery(jp) if jp.exists() else -1
     try:
-        with h5py.File(path, "r+") as f:
+        Path(str(path) + ".tmp").unlink(missing_ok=True)  # the dead session's file to be: never trusted
+        state = _whole_state(path, jp) if jp.exists() else None
+        if state == "final":  # killed between marking the final status and removing the journal
+            jp.unlink()
+        elif state == "closed":  # killed after the close, before the final status: keep its extras
+            with h5py.File(path, "r+") as f:
+                for g in f["runs"].values():
+                    g.attrs["status"] = RECOVERED
+                f.attrs["status"] = RECOVERED
+                f.flush()
+                os.fsync(f.id.get_vfd_handle())
+            jp.unlink()
+            fsync_dir(path.parent)
+            action = "closed before the kill; marked"
+        elif jp.exists():
+            write_h5(jp, path, status=RECOVERED)
+            jp.unlink()
+            fsync_dir(path.parent)
+            action = "rebuilt from the journal"
+        with h5py.File(path, "r+" if action == "nothing to do" else "r") as f:
+            samples, t_last = {}, {}
             for name, g in f["runs"].items():
-                n = int(g.attrs.get("samples_flushed", 0))
-                for ds in g.values():
-                    if isinstance(ds, h5py.Dataset) and ds.maxshape == (None,) and ds.shape[0] > n:
-                        ds.resize((n,))
-                kept[name] = n
+                n = int(g.attrs.get("samples_flushed", g["t"].shape[0] if "t" in g else 0))
                 if str(g.attrs.get("status", "")) == "running":
-                    g.attrs["status"] = "interrupted: recovered"
+                    for ds in g.values():
+                        if isinstance(ds, h5py.Dataset) and ds.maxshape == (None,) and ds.shape[0] > n:
+                            ds.resize((n,))
+                    g.attrs["status"] = RECOVERED
+                    action = "trimmed to samples_flushed"
+                samples[name] = n
+                t_last[name] = float(g["t"][n - 1]) if n and "t" in g else float("nan")
             if str(f.attrs.get("status", "")) == "running":
-                f.attrs["status"] = "interrupted: recovered"
+                f.attrs["status"] = RECOVERED
+            status = str(f.attrs.get("status", "unknown"))
     except OSError as exc:
         raise DataError(f"{path}: cannot open the trace file for recovery ({exc})") from None
-    return kept
+    finally:
+        if lock >= 0:
+            os.close(lock)
+    return Recovery(path, samples, t_last, action, status)
+
+
+def _whole_state(path: Path, journal: Path) -> str | None:
+    """``final`` or ``closed`` when ``path`` opens and holds every sample of ``journal``
+    (with a final status, or still ``running``), else None (rebuild it)."""
+    try:
+        with h5py.File(path, "r") as f:
+            final = str(f.attrs.get("status", "running")) != "running"
+            n = {int(g.attrs.get("samples_flushed", -1)) for g in f["runs"].values()}
+    except (OSError, KeyError):
+        return None
+    try:
+        whole = n == {sum(b.shape[0] for b in read_blocks(journal))}
+    except DataError:
+        whole = final  # a damaged journal: a final file is the record
+    return ("final" if final else "closed") if whole else None
+
+
+def recover(path: Path) -> dict:
+    """:func:`recover_run`, returning run name → samples kept."""
+    return recover_run(path).samples
