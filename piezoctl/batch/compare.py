@@ -158,12 +158,22 @@ def _chunks(specs: list, workers: int) -> list[list]:
 def _execute(todo: list, store: PartStore, hysteresis_file: Path | None, plan: Plan, executor_name: str,
              workers: int, progress: Callable[[int, int], None] | None) -> str:
     """Compute ``todo`` on the executor, writing each finished run's part file; returns its name."""
-    from piezoctl.batch.executors import DaskExecutor, ProcessExecutor, make_executor, run_chunk, warm_up
+    from piezoctl.batch.executors import (
+        DaskExecutor,
+        ProcessExecutor,
+        SerialExecutor,
+        make_executor,
+        run_chunk,
+        runs_inline,
+    )
 
-    if executor_name == "processes":  # forked workers inherit the kernels the parent loaded
-        for c in dict.fromkeys(s.controller for s in todo):
-            warm_up(next(s for s in todo if s.controller == c), None)
-    ex = make_executor(executor_name, workers)
+    inline = runs_inline(executor_name, workers, todo)
+    if executor_name == "processes" and not inline:
+        from piezoctl.sim.warmup import cache_is_cold, warm
+
+        if cache_is_cold():  # compile once here; the forked workers inherit the kernels
+            warm()
+    ex = SerialExecutor() if inline else make_executor(executor_name, workers)
     try:
         tables = _tables(plan, {s.table_key for s in todo}, hysteresis_file, ex)
         chunks = _chunks(todo, ex.workers)
@@ -183,6 +193,8 @@ def _execute(todo: list, store: PartStore, hysteresis_file: Path | None, plan: P
             if progress:
                 progress(n, len(todo))
         name = ex.name if not isinstance(ex, ProcessExecutor) else f"{ex.workers} local processes"
+        if inline:
+            name = "inline (a small compare: a pool would cost more than it saves)"
     finally:
         ex.close()
     return name

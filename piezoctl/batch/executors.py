@@ -19,6 +19,7 @@ narrower of the DAC range and the amplifier's input range) for more than
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import socket
@@ -145,11 +146,28 @@ def calibrate_one(key: str, cfg):
         return key, (None, FAILED + "calibration failed: " + " ".join(str(exc).split()))
 
 
-def warm_up(spec, table) -> None:
-    """Load the compiled kernels with a 10 ms run, so the first real run is not slower."""
-    from dataclasses import replace
+#: Serial compute (s) below which a local pool costs more than it saves: forking, each
+#: worker's numba cache load (~0.5 s, once per worker) and moving the traces back.
+INLINE_BELOW_S = 1.0
+#: Cost of one simulated sample in the fused loop with its trace image, s (a conservative
+#: figure; `make bench` measures ~0.15 µs for the loop alone).
+STEP_COST_S = 0.3e-6
 
-    run_one(replace(spec, duration_s=0.01, keep_traces=False), table)
+
+def estimated_compute_s(specs: Iterable) -> float:
+    """Serial compute time a list of runs needs, s: samples x :data:`STEP_COST_S` + 2 ms a run."""
+    return sum(s.duration_s / s.config.dt_s * STEP_COST_S + 2e-3 for s in specs)
+
+
+def runs_inline(executor_name: str, workers: int, specs: list) -> bool:
+    """Whether a compare is better run in this process than on the pool it names.
+
+    Only the default local pool with its default size is replaced (an explicit
+    ``--workers`` or a Dask scheduler is obeyed): when the runs need less than
+    :data:`INLINE_BELOW_S` of compute, starting workers costs more than the
+    second core saves.  The outcomes are the same bit for bit.
+    """
+    return executor_name == "processes" and workers == 0 and estimated_compute_s(specs) < INLINE_BELOW_S
 
 
 # -- executors ------------------------------------------------------------
@@ -180,23 +198,46 @@ def _watch_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+def _init_worker(parent_pid: int, warm: bool) -> None:
+    """Once per worker, before its first task: the parent watch, then the kernels loaded.
+
+    A forked worker whose parent loaded the kernels has them already; otherwise
+    it loads them from numba's cache here, once, in parallel with the others.
+    """
+    _watch_parent(parent_pid)
+    if warm:
+        from piezoctl.sim import warmup
+
+        if not warmup.kernels_loaded():
+            warmup.warm()
+
+
 class ProcessExecutor:
     """A local pool of worker processes (:class:`concurrent.futures.ProcessPoolExecutor`).
 
-    On Linux the workers are forked, so they inherit the numba kernels the
-    parent has loaded (call :func:`warm_up` before the first task); elsewhere
-    they are spawned and load them from numba's cache.
+    Each worker is initialised once (:func:`_init_worker`): it loads the
+    simulation kernels from numba's cache before its first task, so no run pays
+    for it.  On Linux the workers are forked: when the parent compiled the
+    kernels first (a cold cache, see :func:`piezoctl.sim.warmup.cache_is_cold`),
+    they inherit them instead of each compiling the same code.
+
+    Parameters
+    ----------
+    workers : int
+        Worker processes; 0: one per core.
+    warm : bool
+        Load the simulation kernels in each worker at its start.
     """
 
     name = "processes"
 
-    def __init__(self, workers: int = 0) -> None:
+    def __init__(self, workers: int = 0, warm: bool = True) -> None:
         import multiprocessing as mp
 
         self.workers = workers or os.cpu_count() or 1
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
         self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context(method),
-                                         initializer=_watch_parent, initargs=(os.getpid(),))
+                                         initializer=_init_worker, initargs=(os.getpid(), warm))
 
     def map_unordered(self, fn: Callable, tasks: Iterable[tuple]) -> Iterator:
         """Submit every task now; the iterator yields ``fn(*task)`` as tasks complete."""
@@ -279,10 +320,8 @@ class DaskExecutor:
         """Disconnect, and stop the LocalCluster if this executor started it."""
         for thing in (getattr(self, "_client", None), self._cluster):
             if thing is not None:
-                try:
+                with contextlib.suppress(Exception):  # closing must not hide the real error
                     thing.close()
-                except Exception:  # noqa: BLE001  (closing must not hide the real error)
-                    pass
 
 
 def make_executor(name: str, workers: int = 0):

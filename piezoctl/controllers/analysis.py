@@ -22,6 +22,7 @@ import numpy as np
 
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.composite import make_controller
+from piezoctl.jit import python_kernel
 from piezoctl.models.plant import zoh_discretize
 
 
@@ -44,12 +45,14 @@ def _probe(gains: GainSet, model: ModelParams, dt_s: float, plant: ModelParams |
     ctrl = make_controller(gains, model, dt_s, period_s=1.0, u_limits_v=(-np.inf, np.inf))
     idx = list(ctrl.probe_indices)
     n = 2 + len(idx)
+    # The kernel's own arithmetic, interpreted: a dozen probes need no numba start (~0.5 s).
+    kernel = python_kernel(ctrl.kernel)
 
     def step(v: np.ndarray, d: float) -> np.ndarray:
         ctrl.reset()
         ctrl.set_steady()
         ctrl.state[idx] = v[2:]
-        u = ctrl.kernel(ctrl.params, ctrl.state, ctrl.memory * 0.0, ctrl.table,
+        u = kernel(ctrl.params, ctrl.state, ctrl.memory * 0.0, ctrl.table,
                         v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
         xv = zoh.phi @ v[:2] + zoh.gamma * (plant.b * u + d)
         return np.concatenate([xv, ctrl.state[idx]])

@@ -10,7 +10,6 @@ gains are active.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import firwin
 
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.law import (
@@ -180,7 +179,11 @@ def q_filter_taps(cutoff_hz: float, dt_s: float) -> np.ndarray:
     if not 0.0 < cutoff_hz < nyquist:
         raise ConfigError(f"q_filter_hz = {cutoff_hz:g} Hz outside 0 Hz < q_filter_hz < {nyquist:g} Hz (Nyquist)")
     m = int(np.ceil(1.0 / (cutoff_hz * dt_s)))
-    return firwin(2 * m + 1, cutoff_hz, window="hann", fs=1.0 / dt_s)
+    # Hann-windowed sinc scaled to unit DC gain: scipy.signal.firwin(2m+1, cutoff, window="hann"),
+    # written out so that importing the controllers does not import scipy.signal (~0.5 s).
+    fc = 2.0 * cutoff_hz * dt_s  # cut-off as a fraction of Nyquist
+    taps = fc * np.sinc(fc * np.arange(-m, m + 1)) * np.hanning(2 * m + 1)
+    return taps / taps.sum()
 
 
 def make_controller(

@@ -33,8 +33,8 @@ controller cannot evaluate on measured signals):
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from piezoctl.jit import njit
 from piezoctl.models.static import phase_lookup
 
 # Parameter vector layout: scalars, then the 2m+1 Q-filter taps (m = p[C_QM]).

@@ -20,11 +20,11 @@ loop of bandwidth 1/τc.  τc defaults to 10 ΔT (1 ms at 10 kHz).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from piezoctl.config.schema import GainSet, ModelParams
 from piezoctl.controllers.law import I_DHAT, I_FHAT, I_R, I_U1, I_U2, I_U3, PARTS
 from piezoctl.errors import ConfigError
+from piezoctl.jit import njit
 from piezoctl.models.static import StaticHysteresis
 
 # Parameter vector.

@@ -24,8 +24,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
-from scipy.signal import lfilter
 
 from piezoctl.config.schema import Config
 from piezoctl.devices.base import Device
@@ -105,6 +103,8 @@ def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int
         count += 1
     if count == 0:
         raise SimulationError("calibration recorded no complete steady period; raise calibration.periods")
+    from scipy.ndimage import uniform_filter1d  # lazily: only a calibration pays for scipy.ndimage
+
     return uniform_filter1d(acc / count, SMOOTH_POINTS, mode="wrap")
 
 
@@ -201,6 +201,8 @@ def simulate_model8(a1: float, a2: float, b: float, dt: float, u: np.ndarray, h:
         x, sensor V.
     """
     den = [1.0, -(2.0 - a1 * dt), 1.0 - a1 * dt + a2 * dt * dt]
+    from scipy.signal import lfilter  # lazily: only a calibration pays for scipy.signal
+
     return lfilter([0.0, 0.0, dt * dt], den, b * np.asarray(u) + h + d)
 
 

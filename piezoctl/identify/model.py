@@ -29,10 +29,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 from scipy.linalg import expm
 
 from piezoctl.errors import DataError
+from piezoctl.jit import njit
 
 
 class IdentifyError(DataError):

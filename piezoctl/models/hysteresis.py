@@ -22,9 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from piezoctl.errors import ConfigError
+from piezoctl.jit import njit
 
 
 @dataclass(frozen=True)

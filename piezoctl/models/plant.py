@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from piezoctl.config.schema import ModelParams
 
@@ -46,7 +45,7 @@ def state_matrix(a1: float, a2: float) -> np.ndarray:
 
 
 def zoh_discretize(a1: float, a2: float, dt_s: float) -> SampledPlant:
-    """Exact ZOH discretisation via the augmented matrix exponential.
+    """Exact ZOH discretisation of the model (the matrix exponential in closed form).
 
     Parameters
     ----------
@@ -61,11 +60,30 @@ def zoh_discretize(a1: float, a2: float, dt_s: float) -> SampledPlant:
     -------
     SampledPlant
     """
-    m = np.zeros((3, 3))
-    m[:2, :2] = state_matrix(a1, a2)
-    m[1, 2] = 1.0
-    e = expm(m * dt_s)
-    return SampledPlant(phi=e[:2, :2].copy(), gamma=e[:2, 2].copy(), dt_s=float(dt_s))
+    t = float(dt_s)
+    if a2 * t * t < 1e-3:
+        # Γ's closed form below cancels (1 - Φ11 - a1 Φ01 ≈ a2 t²/2): the general method.
+        from scipy.linalg import expm
+
+        m = np.zeros((3, 3))
+        m[:2, :2] = state_matrix(a1, a2)
+        m[1, 2] = 1.0
+        e = expm(m * t)
+        return SampledPlant(phi=e[:2, :2].copy(), gamma=e[:2, 2].copy(), dt_s=t)
+    # exp(A t) of a 2x2 matrix in closed form (Cayley-Hamilton): with σ = tr(A)/2 = -a1/2 and
+    # q = sqrt(σ² - det A) (imaginary when underdamped), exp(A t) = e^{σt} [cosh(qt) I + sinh(qt)/q (A - σI)],
+    # and Γ = A⁻¹ (Φ - I) [0, 1]ᵀ.  Written out so that a simulation does not import scipy.linalg
+    # (~0.2 s of start-up); agrees with scipy.linalg.expm to ~1e-12 (tests/test_stage.py).
+    sigma = -0.5 * a1
+    qt = np.sqrt(complex(sigma * sigma - a2)) * t
+    if abs(qt) < 1e-4:  # near critical damping: the series, exact to rounding here
+        c, s_over_q = 1.0 + qt * qt / 2.0, t * (1.0 + qt * qt / 6.0)
+    else:
+        c, s_over_q = np.cosh(qt), np.sinh(qt) / qt * t
+    a = state_matrix(a1, a2)
+    phi = (np.exp(sigma * t) * (c * np.eye(2) + s_over_q * (a - sigma * np.eye(2)))).real
+    gamma = np.array([(1.0 - phi[1, 1] - a1 * phi[0, 1]) / a2, phi[0, 1]])
+    return SampledPlant(phi=phi, gamma=gamma, dt_s=t)
 
 
 def transfer_function(model: ModelParams) -> tuple[np.ndarray, np.ndarray]:

@@ -21,9 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from piezoctl.config.schema import StageConfig
+from piezoctl.jit import njit
 from piezoctl.models.hysteresis import PlayHysteresis, design_play_hysteresis, play_step
 from piezoctl.models.plant import zoh_discretize
 from piezoctl.units import um_to_v

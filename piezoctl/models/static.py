@@ -14,7 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+
+from piezoctl.jit import njit
 
 TWO_PI = 2.0 * np.pi
 

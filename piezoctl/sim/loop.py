@@ -11,10 +11,10 @@ step for the loop, against 0.65 µs for one call of the step object alone.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from piezoctl.controllers.law import composite_step
 from piezoctl.controllers.pid import pid_step
+from piezoctl.jit import njit
 from piezoctl.models.stage import P_DT, stage_apply, stage_measure
 
 #: Controller kernels by ``kernel_id``.  An integer switch, not a function-typed argument:
