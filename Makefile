@@ -10,6 +10,7 @@ $(BIN)/piezoctl: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test,bench]'
+	$(BIN)/piezoctl warm-up
 	touch $@
 
 install: $(BIN)/piezoctl

@@ -15,18 +15,21 @@ from pathlib import Path
 
 import numpy as np
 
-from piezoctl.config.schema import Config
+from piezoctl.config import Config, default_gains
 from piezoctl.jit import LazyKernel
 
 
 def _kernels() -> list:
-    """Every kernel of the simulator and of the step objects (module objects, lazy or compiled)."""
-    from piezoctl.controllers import law, pid
+    """The kernels :func:`warm` calls from Python (so numba caches each), lazy or compiled.
+
+    The PID's step kernel is compiled inside :func:`~piezoctl.sim.loop.closed_loop`; its
+    own entry is cached when a session first steps a PID.
+    """
+    from piezoctl.controllers import law
     from piezoctl.models import stage
     from piezoctl.sim import loop
 
-    return [loop.closed_loop, law.composite_step, pid.pid_step, stage.stage_measure, stage.stage_apply,
-            stage.run_open_loop]
+    return [loop.closed_loop, law.composite_step, stage.stage_measure, stage.stage_apply, stage.run_open_loop]
 
 
 def _index_files(kernel) -> list[Path]:
@@ -54,14 +57,15 @@ def warm(cfg: Config | None = None) -> dict[str, float]:
     """Run every simulation kernel once on a short run; returns seconds per step.
 
     A 20-ms run of each controller kind of ``cfg`` (default: the embedded
-    paper set-up), one open-loop drive and one sample of the step objects,
-    so each kernel sees the argument types real runs give it.
+    paper set-up; the fused loop holds the PID's kernel too), one open-loop
+    drive and one sample of the step objects, so each kernel sees the
+    argument types real runs give it.
     """
     from piezoctl.controllers.composite import make_controller
     from piezoctl.models.stage import VirtualStage, build_stage_physics
     from piezoctl.sim.tracking import run_tracking
 
-    cfg = cfg or Config()
+    cfg = cfg or Config(gains=default_gains())
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     kinds = {"pid" if g.controller == "pid" else "composite": name for name, g in cfg.gains.items()}
