@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -12,54 +10,9 @@ import typer
 
 from piezoctl.cli.app import ConfigArg, app, bounded, fail, load
 from piezoctl.cli.check import warn_if_unstable
-from piezoctl.cli.simulate import write_report_or_warn
+from piezoctl.cli.progress import make_progress
+from piezoctl.cli.report import write_report_or_warn
 from piezoctl.errors import PiezoctlError
-
-
-class _Progress:
-    """Progress of the runs on stderr: a rich bar on a terminal, a log line every few seconds otherwise."""
-
-    def __init__(self, every_s: float = 2.0) -> None:
-        self.every_s = every_s
-        self.bar = None
-        self.t0 = self.last = time.monotonic()
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.monotonic()
-        if done == 0:
-            self.t0 = self.last = now
-            if sys.stderr.isatty():
-                from rich.console import Console
-                from rich.progress import (
-                    BarColumn,
-                    MofNCompleteColumn,
-                    Progress,
-                    TextColumn,
-                    TimeElapsedColumn,
-                    TimeRemainingColumn,
-                )
-
-                self.bar = Progress(TextColumn("compare"), BarColumn(), MofNCompleteColumn(),
-                                    TextColumn("runs"), TimeElapsedColumn(), TextColumn("ETA"),
-                                    TimeRemainingColumn(), console=Console(stderr=True), transient=True)
-                self.bar.start()
-                self.task = self.bar.add_task("runs", total=total)
-            else:
-                typer.echo(f"compare: computing {total} runs", err=True)
-            return
-        if self.bar is not None:
-            self.bar.update(self.task, completed=done)
-        elif now - self.last >= self.every_s or done == total:
-            self.last = now
-            elapsed = now - self.t0
-            eta = elapsed / done * (total - done)
-            typer.echo(f"compare: {done}/{total} runs ({100 * done / total:.0f} %), {elapsed:.1f} s elapsed, "
-                       f"ETA {eta:.1f} s", err=True)
-
-    def stop(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-            self.bar = None
 
 
 def _describe(row: dict, names: list[str]) -> str:
@@ -127,63 +80,72 @@ def compare(
     computes only the runs that are missing.  Exit code 1 when a run diverged,
     saturated or exceeded its MAE threshold.
     """
-    from piezoctl.batch.compare import prepare, run_compare
     from piezoctl.cli.options import with_options
-    from piezoctl.io.rundir import default_run_dir
-    from piezoctl.io.tables import to_text
 
-    progress = None if (quiet or as_json) else _Progress()
+    progress = make_progress("compare", "runs", quiet or as_json)
     try:
         cfg, _ = load(config)
         cfg, origins = with_options(cfg, omegas=omega, controllers=controllers, duration_s=duration,
                                     sets=tuple(sets or ()), executor=scheduler, workers=workers,
                                     traces=traces, fail_above_um=fail_above)
-        plan = prepare(cfg, origins, hysteresis)
-        if not (quiet or as_json):
-            for name in plan.controllers:  # the config's own gain sets; sweep points are not checked
-                warn_if_unstable(cfg, name)
-        folder = out or default_run_dir(cfg.source, "compare")
-        result = run_compare(cfg, folder, plan=plan, hysteresis_file=hysteresis, progress=progress)
+        result = _run(cfg, origins, hysteresis, out, progress, warn=not (quiet or as_json))
     except PiezoctlError as exc:
-        if progress is not None:
-            progress.stop()
         fail(exc)
     except KeyboardInterrupt:
+        typer.echo("interrupted: the finished runs are kept; the same command resumes the compare", err=True)
+        raise typer.Exit(code=130) from None
+    finally:
         if progress is not None:
             progress.stop()
-        typer.echo("interrupted: the finished runs are kept; the same command resumes the compare", err=True)
-        raise typer.Exit(code=130)
-    if progress is not None:
-        progress.stop()
     if as_json:
         typer.echo(json.dumps(json.loads(_json_safe(_report(result)))))
     elif quiet:
         typer.echo(str(result.out))
     else:
-        names = [a.name for a in result.plan.axes]
-        how = f"{result.computed} computed on {result.executor}" if result.computed else "none computed"
-        typer.echo(f"compare: {len(result.rows)} runs, {how}, {result.reused} reused from earlier parts, "
-                   f"in {result.wall_s:.1f} s")
-        for t in result.tables:
-            typer.echo("")
-            typer.echo(to_text(t, max_rows=40))
-        if len(result.tables) == 1 and names:
-            typer.echo("(no run at the config's own values: the comparison with the paper is left out)")
-        if result.failed:
-            typer.echo("")
-            typer.echo(f"{len(result.failed)} run(s) failed:")
-            for r in result.failed:
-                typer.echo(f"  {_describe(r, names)}: {r['status']}: {r['reason']}")
-        if result.above:
-            typer.echo("")
-            typer.echo(f"{len(result.above)} run(s) above their MAE threshold:")
-            for r in result.above:
-                typer.echo(f"  {_describe(r, names)}: MAE {r['mae_um']:.4f} µm > {r['threshold_um']:g} µm")
-        typer.echo(f"wrote {result.out} (config.yaml, traces.h5, mae.csv, mae.md, mae.json)")
+        _print_summary(result)
     if report:
-        write_report_or_warn(result.out, echo=not (quiet or as_json))
+        write_report_or_warn(result.out, quiet=quiet or as_json)
     if not result.ok:
         raise typer.Exit(code=1)
+
+
+def _run(cfg, origins, hysteresis: Path | None, out: Path | None, progress, warn: bool):
+    """Plan the compare, warn about unstable gain sets, run it into ``out`` (or a new folder)."""
+    from piezoctl.batch.compare import prepare, run_compare
+    from piezoctl.io.rundir import default_run_dir
+
+    plan = prepare(cfg, origins, hysteresis)
+    if warn:
+        for name in plan.controllers:  # the config's own gain sets; sweep points are not checked
+            warn_if_unstable(cfg, name)
+    folder = out or default_run_dir(cfg.source, "compare")
+    return run_compare(cfg, folder, plan=plan, hysteresis_file=hysteresis, progress=progress)
+
+
+def _print_summary(result) -> None:
+    """The compare's plain-text result: counts, the tables, failures and runs above threshold."""
+    from piezoctl.io.tables import to_text
+
+    names = [a.name for a in result.plan.axes]
+    how = f"{result.computed} computed on {result.executor}" if result.computed else "none computed"
+    typer.echo(f"compare: {len(result.rows)} runs, {how}, {result.reused} reused from earlier parts, "
+               f"in {result.wall_s:.1f} s")
+    for t in result.tables:
+        typer.echo("")
+        typer.echo(to_text(t, max_rows=40))
+    if len(result.tables) == 1 and names:
+        typer.echo("(no run at the config's own values: the comparison with the paper is left out)")
+    if result.failed:
+        typer.echo("")
+        typer.echo(f"{len(result.failed)} run(s) failed:")
+        for r in result.failed:
+            typer.echo(f"  {_describe(r, names)}: {r['status']}: {r['reason']}")
+    if result.above:
+        typer.echo("")
+        typer.echo(f"{len(result.above)} run(s) above their MAE threshold:")
+        for r in result.above:
+            typer.echo(f"  {_describe(r, names)}: MAE {r['mae_um']:.4f} µm > {r['threshold_um']:g} µm")
+    typer.echo(f"wrote {result.out} (config.yaml, traces.h5, mae.csv, mae.md, mae.json)")
 
 
 def _json_safe(data) -> str:

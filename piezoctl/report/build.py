@@ -1,15 +1,17 @@
 """Which figures a run folder allows, and writing them with the page.
 
 :func:`plan_figures` decides from the data alone; :func:`write_report` draws
-each figure in turn (one in memory at a time), saves it to ``figures/`` and
-embeds it in ``report.html``.  The report is written beside the data in a
-hidden staging folder and moved into place at the end, so a failed report
-leaves the previous one (if any) intact.
+the figures (on a pool of forked workers when the caller gives one, else one
+after another), saves them to ``figures/`` and embeds them in ``report.html``.
+The report is written beside the data in a hidden staging folder and moved
+into place at the end, so a failed report leaves the previous one (if any)
+intact.
 """
 
 from __future__ import annotations
 
 import base64
+import gc
 import io
 import os
 import shutil
@@ -23,7 +25,7 @@ from piezoctl.report import figures_tracking as ft
 from piezoctl.report.html import FigureEntry, render_page
 from piezoctl.report.loaders import RunFolder, grid_runs, load_run_folder
 from piezoctl.report.openloop import calibration_open_loop, config_from_text, open_loops
-from piezoctl.report.style import display_name
+from piezoctl.report.style import display_name, set_omegas
 
 FORMATS = ("png", "svg", "pdf")
 DPI = 150
@@ -54,6 +56,8 @@ def _omegas(rf: RunFolder, cfg) -> list[float]:
 def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
     """The figures the folder's data allow, in page order, and notes on what was left out.
 
+    Also fixes the colour of every ω the figures show (:func:`~piezoctl.report.style.set_omegas`).
+
     Parameters
     ----------
     rf : RunFolder
@@ -67,52 +71,80 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
     notes: list[str] = []
     cfg, cfg_problem = config_from_text(rf.config_yaml)
     omegas = _omegas(rf, cfg)
+    _plan_identification(rf, plan)
+    loops: dict = {}
+    if rf.hysteresis is not None or rf.runs:
+        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device, cfg_problem)
+        notes.append(note)
+    shown = set(omegas) | set(loops)
+    if rf.hysteresis is not None:
+        shown |= _plan_calibration(rf, cfg, omegas, loops, plan)
+    grid = grid_runs(rf.runs)
+    if len(grid) < len(rf.runs):
+        notes.append(f"{len(rf.runs)} runs in traces.h5: figures show one per (controller, ω), "
+                     f"{len(grid)} in all; the table lists every run.")
+    _plan_runs(grid, plan)
+    _plan_comparisons(grid, loops, plan)
+    if rf.mae_rows:
+        keys = {r.name for r in grid} if len(grid) < len(rf.runs) else None
+        plan.append(PlannedFigure("MAE against ω", "mae-vs-omega",
+                                  "MAE against ω per controller (log axes), with the paper's values.",
+                                  lambda: ft.mae_figure(rf.mae_rows, keys)))
+    set_omegas(shown)
+    return plan, notes
+
+
+def _plan_identification(rf: RunFolder, plan: list[PlannedFigure]) -> None:
     if rf.frf is not None:
         plan.append(PlannedFigure("Identification", "bode", "Measured frequency response (points) with the fitted "
                                   "model (line): magnitude, phase and coherence.", lambda: fm.bode_figure(rf.frf)))
     if rf.identify_traces and {"t", "u", "y"} <= set(rf.identify_traces):
         plan.append(PlannedFigure("Identification", "identify-traces", "Identification input and output.",
                                   lambda: fm.identify_traces_figure(rf.identify_traces)))
-    loops: dict = {}
-    if rf.hysteresis is not None or rf.runs:
-        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device, cfg_problem)
-        notes.append(note)
-    h = rf.hysteresis
-    if h is not None:
-        cal = calibration_open_loop(h)
-        extra = []
-        if cfg is not None and rf.device.startswith("sim"):
-            from piezoctl.report.openloop import simulate_open_loop
 
-            extra = [simulate_open_loop(cfg, 0.5 * h.omega_rad_s, h.attrs)]
-            if cal is None:
-                extra.append(simulate_open_loop(cfg, h.omega_rad_s, h.attrs))
-        slow_and_run = extra + [lp for lp in loops.values() if lp.source != "calibration loop"]
-        if cal is not None or slow_and_run:
-            plan.append(PlannedFigure(
-                "Calibration", "hysteresis-loops",
-                "Open-loop hysteresis loops, input against output (Fig 1-2 style): slow loops coincide (static "
-                "hysteresis); faster ones widen with the dynamics.",
-                lambda: fm.calibration_loops_figure(cal, slow_and_run)))
-        ws = sorted({h.omega_rad_s, *omegas})
+
+def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: dict, plan: list[PlannedFigure]) -> set:
+    """The calibration's figures; returns the ω (rad/s) they show."""
+    h = rf.hysteresis
+    cal = calibration_open_loop(h)
+    extra = []
+    if cfg is not None and rf.device.startswith("sim"):
+        from piezoctl.report.openloop import simulate_open_loop
+
+        extra = [simulate_open_loop(cfg, 0.5 * h.omega_rad_s, h.attrs)]
+        if cal is None:
+            extra.append(simulate_open_loop(cfg, h.omega_rad_s, h.attrs))
+    slow_and_run = extra + [lp for lp in loops.values() if lp.source != "calibration loop"]
+    if cal is not None or slow_and_run:
         plan.append(PlannedFigure(
-            "Calibration", "static-hysteresis",
-            f"Periodic static hysteresis function H of eq (6) at ω = {', '.join(f'{w:g}' for w in ws)} rad/s (Fig 3).",
-            lambda: fm.static_hysteresis_figure(h, ws)))
-    grid = grid_runs(rf.runs)
-    if len(grid) < len(rf.runs):
-        notes.append(f"{len(rf.runs)} runs in traces.h5: figures show one per (controller, ω), "
-                     f"{len(grid)} in all; the table lists every run.")
+            "Calibration", "hysteresis-loops",
+            "Open-loop hysteresis loops, input against output (Fig 1-2 style): slow loops coincide (static "
+            "hysteresis); faster ones widen with the dynamics.",
+            lambda: fm.calibration_loops_figure(cal, slow_and_run)))
+    ws = sorted({h.omega_rad_s, *omegas})
+    plan.append(PlannedFigure(
+        "Calibration", "static-hysteresis",
+        f"Periodic static hysteresis function H of eq (6) at ω = {', '.join(f'{w:g}' for w in ws)} rad/s (Fig 3).",
+        lambda: fm.static_hysteresis_figure(h, ws)))
+    return set(ws) | {lp.omega_rad_s for lp in slow_and_run}
+
+
+def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
     for r in grid:
-        parts = " and its parts u1, u2, u3" if "u1" in _dataset_names(r) else ""
+        names = _dataset_names(r)
+        parts = " and its parts u1, u2 and u3 (u3, the learning term, on its own axis)" if "u1" in names else ""
         plan.append(PlannedFigure(
             "Tracking runs", f"tracking-{r.controller}-w{_slug(r.omega_rad_s)}",
-            f"{display_name(r.controller)} at {r.omega_rad_s:g} rad/s: reference and output, tracking error, "
-            f"control input{parts} (Fig 6, 10-12).", lambda r=r: ft.tracking_figure(r)))
-        if set(ft.TIMING_DATASETS) & _dataset_names(r):
+            f"{display_name(r.controller)} at {r.omega_rad_s:g} rad/s: reference and output, tracking error "
+            f"(min..max and mean |e| per period over the run), control input{parts}; left the whole run, right "
+            "its last period (Fig 6, 10-12).", lambda r=r: ft.tracking_figure(r)))
+        if set(ft.TIMING_DATASETS) & names:
             plan.append(PlannedFigure("Tracking runs", f"timing-{r.controller}-w{_slug(r.omega_rad_s)}",
                                       f"Real-time timing of {r.name}: lateness and compute time per sample.",
                                       lambda r=r: ft.timing_figure(r)))
+
+
+def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> None:
     by_w: dict[float, list] = {}
     for r in grid:
         by_w.setdefault(r.omega_rad_s, []).append(r)
@@ -131,12 +163,6 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
             "Hysteresis compensation", f"loops-w{_slug(w)}",
             f"Hysteresis loops at {w:g} rad/s, open loop and closed loop with {display_name(closed.controller)} "
             "(Fig 16-18).", lambda ol=ol, closed=closed: ft.loops_figure(ol, closed)))
-    if rf.mae_rows:
-        keys = {r.name for r in grid} if len(grid) < len(rf.runs) else None
-        plan.append(PlannedFigure("MAE against ω", "mae-vs-omega",
-                                  "MAE against ω per controller (log axes), with the paper's values.",
-                                  lambda: ft.mae_figure(rf.mae_rows, keys)))
-    return plan, notes
 
 
 def _dataset_names(run) -> set:
@@ -158,7 +184,67 @@ def _encode(fig, fmt: str, path: Path) -> str:
     return f"data:{mime};base64," + base64.b64encode(data).decode("ascii")
 
 
-def write_report(run_dir: Path, fmt: str = "png") -> Path:
+#: The plan being drawn.  A forked worker inherits it (figures are closures over loaded data,
+#: which do not pickle); tasks name figures by their index in it.
+_PLAN: list[PlannedFigure] = []
+#: Fewest figures worth a pool of worker processes.
+POOL_FROM_FIGURES = 4
+#: Figures drawn between two collections of their reference cycles.
+COLLECT_EVERY = 6
+_DRAWN = [0]
+
+
+def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
+    """Draw figure ``index`` of the current plan into ``stage_dir/figures``; ``(index, data URI)``.
+
+    The cyclic garbage collector is held off while the figure is built and
+    saved (matplotlib allocates tens of thousands of short-lived objects, and
+    collections scanning the loaded data took half the drawing time); the
+    figures' own cycles are collected every :data:`COLLECT_EVERY` figures.
+    """
+    p = _PLAN[index]
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        fig = p.make()
+        uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
+        fig.clear()
+        del fig
+    finally:
+        if enabled:
+            gc.enable()
+    _DRAWN[0] += 1
+    if _DRAWN[0] % COLLECT_EVERY == 0:  # a collection costs ~0.1 s: free the figures' cycles in batches
+        gc.collect(1)
+    return index, uri
+
+
+def _draw_all(plan: list[PlannedFigure], fmt: str, stage: Path, make_pool: Callable[[], object] | None,
+              progress: Callable[[int, int], None] | None) -> list[str]:
+    """Data URIs of every planned figure, in plan order, drawn on a pool when one is worth it."""
+    _PLAN[:] = plan
+    gc.freeze()  # the loaded data and modules: never scanned again, never copied into forked workers by it
+    uris = [""] * len(plan)
+    tasks = [(i, fmt, str(stage)) for i in range(len(plan))]
+    pool = make_pool() if make_pool is not None and len(plan) >= POOL_FROM_FIGURES else None
+    try:
+        results = pool.map_unordered(render_figure, tasks) if pool is not None else (render_figure(*t) for t in tasks)
+        if progress:
+            progress(0, len(plan))
+        for n, (i, uri) in enumerate(results, 1):
+            uris[i] = uri
+            if progress:
+                progress(n, len(plan))
+    finally:
+        if pool is not None:
+            pool.close()
+        _PLAN.clear()
+        gc.unfreeze()
+    return uris
+
+
+def write_report(run_dir: Path, fmt: str = "png", *, make_pool: Callable[[], object] | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> Path:
     """Write ``run_dir/report.html`` and ``run_dir/figures/`` for any run folder.
 
     Parameters
@@ -168,6 +254,13 @@ def write_report(run_dir: Path, fmt: str = "png") -> Path:
         hardware session.
     fmt : {"png", "svg", "pdf"}
         Format of the files in figures/ (the page embeds PNG for PDF).
+    make_pool : callable, optional
+        Returns an executor (``map_unordered(fn, tasks)``, ``close()``, as in
+        :mod:`piezoctl.batch.executors`) whose workers are forked after it is
+        called; the figures are drawn on it when there are at least
+        :data:`POOL_FROM_FIGURES`.  None: drawn one after another here.
+    progress : callable, optional
+        ``progress(done, total)`` over the figures.
 
     Returns
     -------
@@ -189,12 +282,9 @@ def write_report(run_dir: Path, fmt: str = "png") -> Path:
     try:
         shutil.rmtree(stage, ignore_errors=True)
         (stage / "figures").mkdir(parents=True)
-        entries = []
-        for p in plan:
-            fig = p.make()
-            file = Path("figures") / f"{p.name}.{fmt}"
-            entries.append(FigureEntry(p.section, p.name, p.caption, _encode(fig, fmt, stage / file), file.as_posix()))
-            fig.clear()
+        uris = _draw_all(plan, fmt, stage, make_pool, progress)
+        entries = [FigureEntry(p.section, p.name, p.caption, uri, f"figures/{p.name}.{fmt}")
+                   for p, uri in zip(plan, uris, strict=True)]
         (stage / "report.html").write_text(render_page(rf, entries, notes), encoding="utf-8")
         old = run_dir / f".figures.old-{os.getpid()}"
         if (run_dir / "figures").exists():

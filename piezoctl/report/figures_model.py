@@ -12,12 +12,11 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from piezoctl.report.decimate import minmax_envelope
 from piezoctl.report.loaders import FrfData, HysteresisData
 from piezoctl.report.openloop import OpenLoop
-from piezoctl.report.style import T_LABEL, new_figure, styled
+from piezoctl.report.style import T_LABEL, new_figure, omega_color, place_legend, styled
 from piezoctl.units import UM_PER_V
-
-LOOP_COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf"]
 
 
 def magnitude_db(h: np.ndarray) -> np.ndarray:
@@ -70,8 +69,8 @@ def bode_figure(frf: FrfData) -> Figure:
         axes[0].plot([], [], color="#999999", alpha=0.3, lw=6, label=f"fit band {lo:g}–{hi:g} Hz")
     axes[0].set_ylabel("|G| (dB re 1 sensor V/V)")
     axes[1].set_ylabel("phase ∠G (°)")
-    axes[0].legend(loc="lower left", fontsize=7.5)
-    axes[1].legend(loc="lower left")
+    place_legend(axes[0], fontsize=7.5)
+    place_legend(axes[1])
     axes[0].set_title("frequency response: sensor V per amplifier-input V")
     axes[-1].set_xscale("log")
     axes[-1].set_xlabel("frequency f (Hz)")
@@ -84,10 +83,10 @@ def identify_traces_figure(traces: dict) -> Figure:
     fig = new_figure(7.5, 4.4)
     axes = fig.subplots(2, 1, sharex=True)
     t = traces["t"]
-    axes[0].plot(t, traces["u"], color="#444444", lw=0.6)
+    axes[0].plot(*minmax_envelope(t, traces["u"]), color="#444444", lw=0.6)
     axes[0].set_ylabel("input u (V)")
     axes[0].set_title("identification experiment")
-    axes[1].plot(t, traces["y"] * UM_PER_V, color="#1f77b4", lw=0.6)
+    axes[1].plot(*minmax_envelope(t, traces["y"] * UM_PER_V), color="#1f77b4", lw=0.6)
     axes[1].set_ylabel("output x (µm)")
     axes[1].set_xlabel(T_LABEL)
     axes[1].set_xlim(t[0], t[-1])
@@ -118,17 +117,18 @@ def calibration_loops_figure(calibration: OpenLoop | None, loops: Sequence[OpenL
     axes = np.atleast_1d(fig.subplots(1, panels, sharey=True))
     groups = [("static loops (slow input)", slow), ("loops widening with ω", list(loops))] if loops \
         else [("calibration loop", [])]
-    for ax, (title, group) in zip(axes, groups):
-        for i, lp in enumerate(sorted(group, key=lambda x: x.omega_rad_s)):
-            ax.plot(lp.u_v, lp.y_um, color=LOOP_COLORS[(i + 1) % len(LOOP_COLORS)], lw=1.0,
+    for ax, (title, group) in zip(axes, groups, strict=False):
+        for lp in sorted(group, key=lambda x: x.omega_rad_s):
+            ax.plot(lp.u_v, lp.y_um, color=omega_color(lp.omega_rad_s), lw=1.0,
                     label=f"{lp.omega_rad_s:g} rad/s ({lp.source})")
         if calibration is not None:
-            ax.plot(calibration.u_v, calibration.y_um, color="#000000", lw=1.6, ls="--",
+            ax.plot(calibration.u_v, calibration.y_um, color=omega_color(calibration.omega_rad_s), lw=1.8, ls="--",
                     label=f"{calibration.omega_rad_s:g} rad/s ({calibration.source})")
         ax.set_xlabel("input u (V)")
         ax.set_title(title)
-        ax.legend(loc="upper left", fontsize=7.5)
     axes[0].set_ylabel("output x (µm)")
+    for ax in axes:
+        place_legend(ax, fontsize=7.5)
     return fig
 
 
@@ -160,9 +160,9 @@ def static_hysteresis_figure(hyst: HysteresisData, omegas: Sequence[float], hori
     horizon = horizon_s or 2.0 * np.pi / omegas[0]
     fig = new_figure(7.5, 1.5 * len(omegas) + 1.0, left_in=1.1, hspace=0.15)
     axes = np.atleast_1d(fig.subplots(len(omegas), 1, sharex=True, sharey=True))
-    for i, (ax, w) in enumerate(zip(axes, omegas)):
+    for ax, w in zip(axes, omegas, strict=True):
         t, h = static_h_traces(hyst, w, horizon)
-        ax.plot(t, h, color=LOOP_COLORS[i % len(LOOP_COLORS)], lw=1.0, label=f"ω = {w:g} rad/s")
+        ax.plot(t, h, color=omega_color(w), lw=1.0, label=f"ω = {w:g} rad/s")
         ax.set_ylabel(f"ω = {w:g} rad/s\nH (µm)")
     axes[0].set_title("periodic static hysteresis function H(t, ω) = h1(ω t mod 2π), eq (6)")
     axes[-1].set_xlabel(T_LABEL)

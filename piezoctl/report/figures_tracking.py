@@ -14,9 +14,23 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from piezoctl.paper import paper_mae_um
+from piezoctl.report.decimate import minmax_envelope, period_envelope
 from piezoctl.report.loaders import TrackingRun
 from piezoctl.report.openloop import OpenLoop
-from piezoctl.report.style import COLORS, E_LABEL, T_LABEL, U_LABEL, X_LABEL, color, display_name, new_figure, styled
+from piezoctl.report.style import (
+    COLORS,
+    E_LABEL,
+    PART_COLORS,
+    T_LABEL,
+    U_LABEL,
+    X_LABEL,
+    color,
+    display_name,
+    new_figure,
+    omega_color,
+    place_legend,
+    styled,
+)
 
 PART_LABELS = {"u1": "$u_1$ state feedback (eq 19)", "u2": "$u_2$ hysteresis feedforward (eq 20)",
                "u3": "$u_3$ repetitive learning (eq 21)"}
@@ -34,49 +48,109 @@ def _title(run: TrackingRun) -> str:
     return f"{display_name(run.controller)} at ω = {run.omega_rad_s:g} rad/s{tail}"
 
 
+def line(ax, t, y, **kwargs):
+    """``ax.plot`` of a long trace through its min/max envelope per pixel column (every peak kept)."""
+    return ax.plot(*minmax_envelope(t, y), **kwargs)
+
+
+def envelope_band(ax, t, y, period_s: float, color: str, label: str | None = None, mean_label: str | None = None):
+    """The per-period min..max band of ``y`` (and its mean |y| per period as a line) over a whole run."""
+    env = period_envelope(t, y, period_s)
+    tl, lo = env.steps("lo")
+    _, hi = env.steps("hi")
+    ax.fill_between(tl, lo, hi, color=color, alpha=0.28, lw=0, label=label)
+    ax.plot(tl, lo, color=color, lw=0.6)
+    ax.plot(tl, hi, color=color, lw=0.6)
+    if mean_label is not None:
+        ax.plot(*env.steps("mean_abs"), color=color, lw=1.4, ls="--", label=mean_label)
+    return env
+
+
+def last_period(run: TrackingRun) -> tuple[float, float]:
+    """The last full period of the run, s (all of it if shorter than a period)."""
+    t = run.traces["t"]
+    return max(float(t[0]), float(t[-1]) - run.period_s), float(t[-1])
+
+
+def _zoomed(ax, t, y, lo, hi, **kwargs):
+    sel = (t >= lo) & (t <= hi)
+    return ax.plot(t[sel], y[sel], **kwargs)
+
+
 @styled
 def tracking_figure(run: TrackingRun) -> Figure:
-    """Reference and output, tracking error and control input of one run (Fig 6, 10-12).
+    """One run over its whole length (left) and over its last period (right) (Fig 6, 10-12).
 
     Parameters
     ----------
     run : TrackingRun
         Uses ``t`` (s), ``x_d``, ``x``, ``e`` (µm), ``u`` (V) and, where
-        present, ``u1``, ``u2``, ``u3`` (V) in a fourth panel.
+        present, ``u1``, ``u2`` (V) in a fourth row and ``u3`` (V) in a fifth,
+        on its own axis (it is ~1 % of u).
 
     Returns
     -------
     Figure
-        Panels sharing the time axis, top to bottom.
+        Rows: position (reference and output), tracking error (the whole
+        run as the min..max band and mean |e| per period), u, the parts of u.
+        Left column: the whole run, the zoomed period shaded; right: that
+        period sample by sample.
     """
     tr = run.traces
-    parts = [p for p in ("u1", "u2", "u3") if p in tr]
-    n = 4 if parts else 3
-    fig = new_figure(7.5, 2.0 * n + 0.6)
-    axes = fig.subplots(n, 1, sharex=True)
     t = tr["t"]
-    ax = axes[0]
-    ax.plot(t, tr["x_d"], color=COLORS["reference"], lw=1.6, label="reference $x_d$")
-    ax.plot(t, tr["x"], color=color(run.controller), lw=1.0, ls="--", label="output $x$")
-    ax.set_ylabel(X_LABEL)
-    headroom(ax)
-    ax.legend(loc="upper right", ncols=2)
-    ax.set_title(_title(run))
-    axes[1].plot(t, tr["e"], color=color(run.controller), lw=0.9, label="$e = x - x_d$")
-    axes[1].set_ylabel(E_LABEL)
-    axes[1].legend(loc="upper right")
-    axes[2].plot(t, tr["u"], color="#444444", lw=0.9, label="u")
-    axes[2].set_ylabel(U_LABEL)
-    axes[2].legend(loc="upper right")
-    if parts:
-        for p, c in zip(parts, ("#1f77b4", "#ff7f0e", "#2ca02c")):
-            axes[3].plot(t, tr[p], color=c, lw=0.9, label=PART_LABELS[p])
-        axes[3].set_ylabel("parts of u (V)")
-        headroom(axes[3], 0.45)
-        axes[3].legend(loc="upper right", ncols=3, fontsize=7.5)
-    axes[-1].set_xlabel(T_LABEL)
-    axes[-1].set_xlim(t[0], t[-1])
+    rows = [("x", X_LABEL), ("e", E_LABEL), ("u", U_LABEL)]
+    if "u1" in tr or "u2" in tr:
+        rows.append(("u12", "$u_1$, $u_2$ (V)"))
+    if "u3" in tr:
+        rows.append(("u3", "$u_3$ (V)"))
+    n = len(rows)
+    fig = new_figure(10.0, 1.85 * n + 0.9, top_in=0.5, left_in=0.85, hspace=0.18, wspace=0.22)
+    gs = fig.add_gridspec(n, 2, width_ratios=[2.5, 1.0])
+    left = [fig.add_subplot(gs[i, 0]) for i in range(n)]
+    right = [fig.add_subplot(gs[i, 1]) for i in range(n)]
+    for col in (left, right):
+        for ax in col[:-1]:
+            ax.sharex(col[-1])
+            ax.tick_params(labelbottom=False)
+    lo, hi = last_period(run)
+    c = color(run.controller)
+    for (key, ylabel), ax, z in zip(rows, left, right, strict=True):
+        _tracking_row(ax, z, key, tr, run, lo, hi, c)
+        ax.set_ylabel(ylabel)
+        ax.axvspan(lo, hi, color="#999999", alpha=0.15, lw=0)
+    for ax in left + right:
+        place_legend(ax, fontsize=7.5)
+    left[0].set_title(_title(run) + ": the whole run")
+    right[0].set_title("last period (shaded, left)")
+    left[-1].set_xlabel(T_LABEL)
+    right[-1].set_xlabel(T_LABEL)
+    left[-1].set_xlim(t[0], t[-1])
+    right[-1].set_xlim(lo, hi)
+    right[-1].tick_params(axis="x", labelrotation=30)
     return fig
+
+
+def _tracking_row(ax, z, key: str, tr: dict, run: TrackingRun, lo: float, hi: float, c: str) -> None:
+    """One row of :func:`tracking_figure`: the whole run on ``ax``, the last period on ``z``."""
+    t = tr["t"]
+    if key == "x":
+        line(ax, t, tr["x_d"], color=COLORS["reference"], lw=1.4, label="reference $x_d$")
+        line(ax, t, tr["x"], color=c, lw=0.9, ls="--", label="output $x$")
+        _zoomed(z, t, tr["x_d"], lo, hi, color=COLORS["reference"], lw=1.6)
+        _zoomed(z, t, tr["x"], lo, hi, color=c, lw=1.1, ls="--")
+    elif key == "e":
+        envelope_band(ax, t, tr["e"], run.period_s, c, label="min..max of e per period",
+                      mean_label="mean |e| per period")
+        ax.axhline(0.0, color="#888888", lw=0.6)
+        _zoomed(z, t, tr["e"], lo, hi, color=c, lw=0.9, label="$e = x - x_d$")
+    elif key == "u":
+        line(ax, t, tr["u"], color="#444444", lw=0.8, label="u")
+        _zoomed(z, t, tr["u"], lo, hi, color="#444444", lw=1.0)
+    else:
+        for p in ("u1", "u2") if key == "u12" else ("u3",):
+            if p in tr:
+                line(ax, t, tr[p], color=PART_COLORS[p], lw=0.8, label=PART_LABELS[p])
+                _zoomed(z, t, tr[p], lo, hi, color=PART_COLORS[p], lw=1.0)
 
 
 def peak_window(run: TrackingRun, half_width_frac: float = 0.06) -> tuple[float, float]:
@@ -155,13 +229,15 @@ def comparison_figure(runs: Sequence[TrackingRun]) -> Figure:
     z_x, z_e = fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
     ax_e.sharex(ax_x)
     ref = runs[0].traces
-    ax_x.plot(ref["t"], ref["x_d"], color=COLORS["reference"], lw=1.8, ls=":", label="reference $x_d$", zorder=4)
+    line(ax_x, ref["t"], ref["x_d"], color=COLORS["reference"], lw=1.8, ls=":", label="reference $x_d$", zorder=4)
     for r in runs:
         tr = r.traces
         mae = r.metric("mae_um")
         lab = display_name(r.controller) + (f" (MAE {mae:.4g} µm)" if mae is not None else "")
-        ax_x.plot(tr["t"], tr["x"], color=color(r.controller), lw=1.0, label=lab)
-        ax_e.plot(tr["t"], tr["e"], color=color(r.controller), lw=0.9, label=display_name(r.controller))
+        line(ax_x, tr["t"], tr["x"], color=color(r.controller), lw=1.0, label=lab)
+        envelope_band(ax_e, tr["t"], tr["e"], r.period_s, color(r.controller))
+    ax_e.axhline(0.0, color="#888888", lw=0.6)
+    ax_e.set_title("tracking error: min..max band per period", fontsize=9)
     lo, hi = peak_window(runs[0])
     _mark(ax_x, lo, hi, *_zoom(z_x, runs, "x", lo, hi, True))
     _mark(ax_e, lo, hi, *_zoom(z_e, runs, "e", lo, hi, False))
@@ -202,7 +278,7 @@ def loops_figure(open_loop: OpenLoop | None, closed: TrackingRun) -> Figure:
     axes = np.atleast_1d(fig.subplots(1, n))
     if open_loop is not None:
         ax = axes[0]
-        ax.plot(open_loop.u_v, open_loop.y_um, color="#d62728", lw=1.2)
+        ax.plot(open_loop.u_v, open_loop.y_um, color=omega_color(open_loop.omega_rad_s), lw=1.2)
         ax.set_xlabel("input u (V)")
         ax.set_ylabel("output x (µm)")
         ax.set_title(f"open loop, {open_loop.omega_rad_s:g} rad/s\n({open_loop.source})")
@@ -216,7 +292,7 @@ def loops_figure(open_loop: OpenLoop | None, closed: TrackingRun) -> Figure:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("reference x_d (µm)")
     ax.set_ylabel("output x (µm)")
-    ax.legend(loc="upper left")
+    place_legend(ax)
     ax.set_title(f"closed loop, {display_name(closed.controller)}, {closed.omega_rad_s:g} rad/s")
     return fig
 
@@ -248,17 +324,17 @@ def mae_figure(rows: Sequence[dict], grid_keys: set | None = None, with_paper: b
     -------
     Figure
     """
-    fig = new_figure(6.5, 4.5)
+    fig = new_figure(9.5, 4.5, right_in=3.1)  # the legend goes right of the axes: it covers no point
     ax = fig.subplots()
     main = [r for r in rows if grid_keys is None or r.get("key") in grid_keys]
     rest = [r for r in rows if grid_keys is not None and r.get("key") not in grid_keys]
     omegas = set()
     for c, pts in _grouped(main).items():
-        w, m = zip(*pts)
+        w, m = zip(*pts, strict=True)
         omegas |= set(w)
         ax.plot(w, m, marker="o", ms=6, lw=1.6, color=color(c), label=f"{display_name(c)} (this run)")
     for c, pts in _grouped(rest).items():
-        w, m = zip(*pts)
+        w, m = zip(*pts, strict=True)
         ax.plot(w, m, ls="none", marker=".", ms=4, alpha=0.5, color=color(c))
     if with_paper:
         for c in sorted({str(r["controller"]) for r in rows}):
@@ -267,7 +343,7 @@ def mae_figure(rows: Sequence[dict], grid_keys: set | None = None, with_paper: b
             for pts, ls, mk, what in ((exp, "--", "s", "paper, experiment"), (sim, ":", "x", "paper, simulation")):
                 pts = [(w, v) for w, v in pts if v is not None]
                 if pts:
-                    w, m = zip(*pts)
+                    w, m = zip(*pts, strict=True)
                     ax.plot(w, m, ls=ls, marker=mk, mfc="none", ms=6, lw=1.0, color=color(c),
                             label=f"{display_name(c)} ({what})")
     ax.set_xscale("log")
@@ -279,7 +355,7 @@ def mae_figure(rows: Sequence[dict], grid_keys: set | None = None, with_paper: b
     ax.set_xlabel("reference angular velocity ω (rad/s)")
     ax.set_ylabel("MAE over the run (µm)")
     ax.set_title("mean absolute error against ω")
-    ax.legend(loc="best", fontsize=7.5)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=7.5)
     return fig
 
 
@@ -306,7 +382,7 @@ def timing_figure(run: TrackingRun) -> Figure:
     fig = new_figure(4.0 * len(keys) + 0.5, 3.6, wspace=0.35)
     axes = np.atleast_1d(fig.subplots(1, len(keys)))
     dt_us = 1e6 * float(run.attrs.get("dt_s", 1e-4))
-    for ax, k in zip(axes, keys):
+    for ax, k in zip(axes, keys, strict=True):
         v = 1e6 * np.asarray(tr[k], dtype=float)
         v = v[np.isfinite(v)]
         ax.hist(v, bins=60, color="#1f77b4", log=True)
@@ -315,5 +391,5 @@ def timing_figure(run: TrackingRun) -> Figure:
         ax.set_xlabel(f"{what} per sample (µs)")
         ax.set_ylabel("samples")
         ax.set_title(f"{what}: max {v.max() if v.size else float('nan'):.1f} µs")
-        ax.legend(loc="upper right")
+        place_legend(ax)
     return fig

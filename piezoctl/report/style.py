@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 
 import matplotlib
+import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -38,9 +39,15 @@ STYLE = {
     "pdf.fonttype": 42,
 }
 
-#: Colours of the paper's controllers; others take the cycle.
+#: Colours of the paper's controllers; others take the cycle.  A controller has one colour in every figure.
 COLORS = {"emk": "#d62728", "observer": "#1f77b4", "proposed": "#2ca02c", "reference": "#222222"}
 _CYCLE = ["#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf", "#ff7f0e"]
+#: Colours of the reference angular velocities, in increasing ω; none is a paper controller's colour.
+OMEGA_PALETTE = ["#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#393b79",
+                 "#637939", "#843c39"]
+#: Colours of the parts of u (tracking figures, where ω has no colour).
+PART_COLORS = {"u1": "#555555", "u2": "#ff7f0e", "u3": "#6a3d9a"}
+_OMEGA_COLORS: dict[float, str] = {}
 
 #: Axis labels, with units.
 T_LABEL = "time t (s)"
@@ -54,6 +61,25 @@ def color(controller: str) -> str:
     if controller in COLORS:
         return COLORS[controller]
     return _CYCLE[sum(map(ord, controller)) % len(_CYCLE)]
+
+
+def set_omegas(omegas) -> None:
+    """Fix the colour of each ω (rad/s) a report shows: the palette in increasing ω.
+
+    Called once per report before any figure is drawn, so an ω has the same
+    colour in every figure of the page (the workers that draw them inherit it).
+    """
+    _OMEGA_COLORS.clear()
+    for i, w in enumerate(sorted({float(w) for w in omegas})):
+        _OMEGA_COLORS[w] = OMEGA_PALETTE[i % len(OMEGA_PALETTE)]
+
+
+def omega_color(omega_rad_s: float) -> str:
+    """The colour of one ω (rad/s): fixed by :func:`set_omegas`, else the next free one."""
+    w = float(omega_rad_s)
+    if w not in _OMEGA_COLORS:
+        _OMEGA_COLORS[w] = OMEGA_PALETTE[len(_OMEGA_COLORS) % len(OMEGA_PALETTE)]
+    return _OMEGA_COLORS[w]
 
 
 def display_name(controller: str) -> str:
@@ -85,3 +111,84 @@ def new_figure(width_in: float = 7.5, height_in: float = 5.5, *, left_in: float 
     fig.subplots_adjust(left=left_in / width_in, right=1.0 - right_in / width_in, bottom=bottom_in / height_in,
                         top=1.0 - top_in / height_in, hspace=hspace, wspace=wspace)
     return fig
+
+
+#: Legend positions tried inside the axes, best first.
+_CORNERS = ("upper right", "upper left", "lower right", "lower left", "center right", "center left",
+            "upper center", "lower center")
+
+
+def _data_points(ax) -> np.ndarray:
+    """Display coordinates of the axes' lines and filled areas, lines densified (N, 2)."""
+    pts = []
+    for line in ax.get_lines():
+        xy = np.asarray(line.get_xydata(), dtype=float)
+        if xy.size == 0 or not line.get_visible():
+            continue
+        xy = ax.transData.transform(xy)
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        if line.get_linestyle() not in ("None", "none", "", " ") and 1 < len(xy) < 2000:
+            seg = np.linspace(0.0, 1.0, 24)[:, None, None]
+            xy = (xy[:-1] * (1 - seg) + xy[1:] * seg).reshape(-1, 2)
+        pts.append(xy)
+    for coll in ax.collections:
+        for path in coll.get_paths():
+            v = coll.get_transform().transform(path.vertices)
+            pts.append(v[np.all(np.isfinite(v), axis=1)])
+    return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
+def _corner_box(ax, loc: str, width: float, height: float, pad: float):
+    """Display-space box ``(x0, y0, x1, y1)`` a legend of that size takes at ``loc`` inside ``ax``."""
+    box = ax.get_window_extent()
+    vert, _, horiz = loc.partition(" ") if " " in loc else ("center", "", loc)
+    if loc in ("center right", "center left"):
+        vert, horiz = "center", loc.split()[1]
+    elif loc in ("upper center", "lower center"):
+        vert, horiz = loc.split()[0], "center"
+    x0 = {"left": box.x0 + pad, "right": box.x1 - pad - width, "center": 0.5 * (box.x0 + box.x1 - width)}[horiz]
+    y0 = {"lower": box.y0 + pad, "upper": box.y1 - pad - height, "center": 0.5 * (box.y0 + box.y1 - height)}[vert]
+    return x0, y0, x0 + width, y0 + height
+
+
+def _count_inside(points: np.ndarray, box) -> int:
+    x0, y0, x1, y1 = box
+    inside = (points[:, 0] >= x0 - 2) & (points[:, 0] <= x1 + 2) & (points[:, 1] >= y0 - 2) & (points[:, 1] <= y1 + 2)
+    return int(np.count_nonzero(inside))
+
+
+def place_legend(ax, *, raise_top: bool = True, **kwargs):
+    """A legend in a corner of ``ax`` that covers no data, chosen from the data drawn.
+
+    Measures the legend once, then tries the corners (:data:`_CORNERS`); if
+    every one covers data, raises the top of the y-axis (up to three times,
+    25 % of the span each) to free the upper corners, and failing that puts
+    the legend outside, right of the axes.  Call it after everything is drawn
+    and the limits are set.
+
+    Returns
+    -------
+    matplotlib.legend.Legend or None
+        None when nothing in ``ax`` has a label.
+    """
+    handles, labels = ax.get_legend_handles_labels()
+    if not handles:
+        return None
+    renderer = ax.figure.canvas.get_renderer()
+    leg = ax.legend(loc="upper right", **kwargs)
+    ext = leg.get_window_extent(renderer)
+    pad = leg.borderaxespad * renderer.points_to_pixels(leg._fontsize)
+    leg.remove()
+    for attempt in range(4 if raise_top else 1):
+        ax.get_xlim(), ax.get_ylim()  # settle autoscaling before reading positions
+        points = _data_points(ax)
+        for loc in _CORNERS:
+            if _count_inside(points, _corner_box(ax, loc, ext.width, ext.height, pad)) == 0:
+                return ax.legend(loc=loc, **kwargs)
+        if attempt < 3 and raise_top:
+            lo, hi = ax.get_ylim()
+            if ax.get_yscale() == "log":
+                ax.set_ylim(lo, hi * (hi / lo) ** 0.25)
+            else:
+                ax.set_ylim(lo, hi + 0.25 * (hi - lo))
+    return ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
