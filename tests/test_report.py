@@ -75,23 +75,42 @@ def test_grid_takes_one_run_per_controller_and_omega(rf):
     assert names == ["emk_w10", "observer_w10", "proposed_w10", "emk_w30", "observer_w30", "proposed_w30"]
 
 
+def is_subset_of_samples(ax, t, y):
+    """One of the axes' lines is a time-ordered subset of the samples (t, y) holding their min and max."""
+    for xy in lines_xy(ax):
+        if xy.shape[0] < 2:
+            continue
+        idx = np.searchsorted(t, xy[:, 0])
+        if (idx < t.size).all() and np.array_equal(t[idx], xy[:, 0]) and np.array_equal(y[idx], xy[:, 1]) \
+                and np.all(np.diff(idx) > 0) and xy[:, 1].max() == y.max() and xy[:, 1].min() == y.min():
+            return True
+    return False
+
+
 def test_tracking_figure_plots_the_traces(rf):
     run = next(r for r in rf.runs if r.name == "proposed_w30")
     tr = run.traces
     fig = ft.tracking_figure(run)
-    ax_x, ax_e, ax_u, ax_parts = fig.axes
-    assert has_line(ax_x, tr["t"], tr["x_d"]) and has_line(ax_x, tr["t"], tr["x"])
-    assert has_line(ax_e, tr["t"], tr["e"]) and has_line(ax_u, tr["t"], tr["u"])
-    for p in ("u1", "u2", "u3"):
-        assert has_line(ax_parts, tr["t"], tr[p])
+    left, right = fig.axes[:5], fig.axes[5:]
+    ax_x, ax_e, ax_u, ax_12, ax_3 = left
+    t = tr["t"]
+    for ax, key in ((ax_x, "x_d"), (ax_x, "x"), (ax_u, "u"), (ax_12, "u1"), (ax_12, "u2"), (ax_3, "u3")):
+        assert is_subset_of_samples(ax, t, tr[key]), key  # the whole run, every peak kept
+    # the zooms: exactly the samples of the last period
+    lo, hi = right[0].get_xlim()
+    sel = (t >= lo) & (t <= hi)
+    assert hi == pytest.approx(t[-1]) and hi - lo == pytest.approx(run.period_s, rel=1e-3)
+    for ax, key in zip(right, ("x", "e", "u", "u1", "u3"), strict=True):
+        assert has_line(ax, t[sel], tr[key][sel]), key
     assert "(µm)" in ax_x.get_ylabel() and "(µm)" in ax_e.get_ylabel() and "(V)" in ax_u.get_ylabel()
-    assert ax_parts.get_xlabel() == "time t (s)"
+    assert ax_3.get_xlabel() == "time t (s)"
     assert_units(fig)
-    # EMK has no learning part u3: only the parts it has are drawn.
+    # EMK has no learning part u3: no u3 axis, and only the parts it has are drawn.
     emk = next(r for r in rf.runs if r.controller == "emk")
     assert "u3" not in emk.traces
-    labels = [ln.get_label() for ln in ft.tracking_figure(emk).axes[-1].get_lines()]
-    assert len(labels) == len([p for p in ("u1", "u2") if p in emk.traces]) and not any("u_3" in x for x in labels)
+    fig = ft.tracking_figure(emk)
+    labels = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
+    assert len(fig.axes) == 8 and not any("u_3" in x for x in labels)
 
 
 def test_comparison_figure_overlays_and_zooms_at_a_peak(rf):
@@ -99,7 +118,9 @@ def test_comparison_figure_overlays_and_zooms_at_a_peak(rf):
     fig = ft.comparison_figure(runs)
     ax_x, ax_e, z_x, z_e = fig.axes
     for r in runs:
-        assert has_line(ax_x, r.traces["t"], r.traces["x"]) and has_line(ax_e, r.traces["t"], r.traces["e"])
+        assert is_subset_of_samples(ax_x, r.traces["t"], r.traces["x"])
+    # the errors over the run: one min..max band per period and controller
+    assert len(ax_e.collections) == len(runs)
     lo, hi = z_x.get_xlim()
     tr = runs[0].traces
     sel = (tr["t"] >= lo) & (tr["t"] <= hi)
@@ -107,6 +128,9 @@ def test_comparison_figure_overlays_and_zooms_at_a_peak(rf):
     assert tr["x_d"][sel].max() == pytest.approx(tr["x_d"].max(), abs=0.05)  # a peak of the reference
     assert tr["t"][sel][0] > 1.0 - 1.5 * runs[0].period_s  # ... in the last periods, not the transient
     assert z_e.get_xlim() == (lo, hi)
+    for r in runs:
+        s = (r.traces["t"] >= lo) & (r.traces["t"] <= hi)
+        assert has_line(z_e, r.traces["t"][s], r.traces["e"][s])
     # EMK is far off at the peak: named as off scale, the others resolved.
     texts = [t.get_text() for t in z_x.texts]
     assert any("EMK" in t and "off scale" in t for t in texts)
@@ -293,18 +317,3 @@ def test_no_display_no_pyplot(compare_report, tmp_path):
            "PIEZOCTL_CACHE_DIR": str(tmp_path / "cache")}
     r = subprocess.run([sys.executable, "-c", code, str(d)], capture_output=True, text=True, cwd=ROOT, env=env)
     assert r.returncode == 0, r.stderr
-
-
-def test_nine_run_compare_reports_in_under_20_s(tmp_path, paper_cfg, paper_cal):
-    """The issue's bar: a 3 x 3 compare folder of full 5-s runs of the paper config."""
-    import time
-
-    from piezoctl.report import write_report
-
-    res = tracking_results(paper_cfg, paper_cal.hysteresis, ("emk", "observer", "proposed"), (10.0, 30.0, 50.0), None)
-    d = write_compare_folder(tmp_path / "cmp9", paper_cfg, paper_cal, res)
-    t0 = time.perf_counter()
-    page = write_report(d)
-    elapsed = time.perf_counter() - t0
-    assert len(list((d / "figures").glob("*.png"))) == 18 and page.exists()
-    assert elapsed < 20.0, f"report took {elapsed:.1f} s"

@@ -69,11 +69,11 @@ def bode_figure(frf: FrfData) -> Figure:
         axes[0].plot([], [], color="#999999", alpha=0.3, lw=6, label=f"fit band {lo:g}–{hi:g} Hz")
     axes[0].set_ylabel("|G| (dB re 1 sensor V/V)")
     axes[1].set_ylabel("phase ∠G (°)")
-    place_legend(axes[0], fontsize=7.5)
-    place_legend(axes[1])
     axes[0].set_title("frequency response: sensor V per amplifier-input V")
     axes[-1].set_xscale("log")
     axes[-1].set_xlabel("frequency f (Hz)")
+    place_legend(axes[0], fontsize=7.5)
+    place_legend(axes[1])
     return fig
 
 

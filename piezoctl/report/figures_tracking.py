@@ -118,8 +118,6 @@ def tracking_figure(run: TrackingRun) -> Figure:
         _tracking_row(ax, z, key, tr, run, lo, hi, c)
         ax.set_ylabel(ylabel)
         ax.axvspan(lo, hi, color="#999999", alpha=0.15, lw=0)
-    for ax in left + right:
-        place_legend(ax, fontsize=7.5)
     left[0].set_title(_title(run) + ": the whole run")
     right[0].set_title("last period (shaded, left)")
     left[-1].set_xlabel(T_LABEL)
@@ -127,6 +125,8 @@ def tracking_figure(run: TrackingRun) -> Figure:
     left[-1].set_xlim(t[0], t[-1])
     right[-1].set_xlim(lo, hi)
     right[-1].tick_params(axis="x", labelrotation=30)
+    for ax in left + right:  # last: the limits are final
+        place_legend(ax, fontsize=7.5)
     return fig
 
 
@@ -278,7 +278,9 @@ def loops_figure(open_loop: OpenLoop | None, closed: TrackingRun) -> Figure:
     axes = np.atleast_1d(fig.subplots(1, n))
     if open_loop is not None:
         ax = axes[0]
-        ax.plot(open_loop.u_v, open_loop.y_um, color=omega_color(open_loop.omega_rad_s), lw=1.2)
+        ax.plot(open_loop.u_v, open_loop.y_um, color=omega_color(open_loop.omega_rad_s), lw=1.2,
+                label=f"{open_loop.omega_rad_s:g} rad/s, open loop")
+        place_legend(ax)
         ax.set_xlabel("input u (V)")
         ax.set_ylabel("output x (µm)")
         ax.set_title(f"open loop, {open_loop.omega_rad_s:g} rad/s\n({open_loop.source})")

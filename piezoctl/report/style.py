@@ -180,7 +180,8 @@ def place_legend(ax, *, raise_top: bool = True, **kwargs):
     pad = leg.borderaxespad * renderer.points_to_pixels(leg._fontsize)
     leg.remove()
     for attempt in range(4 if raise_top else 1):
-        ax.get_xlim(), ax.get_ylim()  # settle autoscaling before reading positions
+        ax.get_xlim(), ax.get_ylim()  # settle autoscaling and the aspect before reading positions
+        ax.apply_aspect()
         points = _data_points(ax)
         for loc in _CORNERS:
             if _count_inside(points, _corner_box(ax, loc, ext.width, ext.height, pad)) == 0:
