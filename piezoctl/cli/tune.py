@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Annotated
 
@@ -10,13 +11,15 @@ import typer
 import yaml
 
 from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
+from piezoctl.cli.progress import Progress, make_progress
 from piezoctl.errors import PiezoctlError
 
 
 @app.command()
 def tune(
     config: ConfigArg = None,
-    controller: Annotated[ControllerName, typer.Option("--controller", "-c", help="Gain set to tune.")] = ControllerName.proposed,
+    controller: Annotated[ControllerName, typer.Option(
+        "--controller", "-c", help="Gain set to tune.")] = ControllerName.proposed,
     budget: Annotated[int, typer.Option("--budget", min=20, max=100000,
                                         help="Evaluations to spend (each runs one tracking run per ω).")] = 300,
     omega: Annotated[str | None, typer.Option(
@@ -25,10 +28,12 @@ def tune(
         "--duration", "-d", callback=bounded("duration", "s", 1e-2, 600.0),
         help="Run length, s. Default: the config's.")] = None,
     scheduler: Annotated[str, typer.Option(
-        "--scheduler", help="processes (default), serial, local (a Dask LocalCluster) or tcp://HOST:PORT.")] = "processes",
+        "--scheduler",
+        help="processes (default), serial, local (a Dask LocalCluster) or tcp://HOST:PORT.")] = "processes",
     workers: Annotated[int, typer.Option("--workers", min=0, max=1024, help="Worker processes; 0: one per core.")] = 0,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the search.")] = 0,
     out: OutOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress on stderr.")] = False,
 ) -> None:
     """Tune a gain set by differential evolution on the virtual stage, subject to `check` and the amplifier envelope."""
     from piezoctl.batch.executors import make_executor, ordered_map
@@ -44,11 +49,14 @@ def tune(
         omegas = parse_omegas(omega) if omega else None
         table, _ = load_or_calibrate(cfg)
         executor = make_executor(scheduler, workers)
+        progress = make_progress("tune", "evaluations", quiet)
         try:
             result = run_tune(cfg, controller.value, table, budget=budget, omegas=omegas, duration_s=duration,
-                              seed=seed, workers=ordered_map(executor))
+                              seed=seed, workers=counted_map(ordered_map(executor), progress, budget))
         finally:
             executor.close()
+            if progress is not None:
+                progress.stop()
         tuned_cfg = _with(cfg, result.after)
         verdict = check_gain_set(tuned_cfg, controller.value)
         folder = out or default_run_dir(cfg.source, "tune", controller.value)
@@ -75,11 +83,37 @@ def tune(
             }, indent=2))
     except PiezoctlError as exc:
         fail(exc)
-    for w, b, a in zip(result.omegas, result.mae_before_um, result.mae_after_um):
+    for w, b, a in zip(result.omegas, result.mae_before_um, result.mae_after_um, strict=True):
         typer.echo(f"{controller.value} at {w:g} rad/s: MAE {b:.4f} µm -> {a:.4f} µm")
-    typer.echo(f"tuned set: {', '.join(f'{k} = {v:.6g}' for k, v in gain_set_to_dict(result.after).items() if isinstance(v, float))}")
+    tuned = gain_set_to_dict(result.after).items()
+    typer.echo(f"tuned set: {', '.join(f'{k} = {v:.6g}' for k, v in tuned if isinstance(v, float))}")
     typer.echo(f"check: {'STABLE' if verdict.ok else 'UNSTABLE'}, spectral radius {verdict.spectral_radius:.4f}")
     typer.echo(f"wrote {Path(folder) / name}")
+
+
+def counted_map(map_fn: Callable, progress: Progress | None, budget: int) -> Callable:
+    """``map_fn`` reporting the evaluations done so far to ``progress`` (of about ``budget``).
+
+    The search evaluates one generation per call.  Its total, for the ETA, is
+    estimated from the first generation's size as :func:`piezoctl.batch.tune.tune`
+    sizes the search (``budget // generation - 1`` generations after the
+    first, at least one); it never shows less than what is done.
+    """
+    if progress is None:
+        return map_fn
+    done, total = [0], [budget]
+    progress(0, budget)
+
+    def _map(fn: Callable, iterable: Iterable) -> list:
+        out = map_fn(fn, iterable)
+        if done[0] == 0 and out:
+            total[0] = len(out) * (max(1, budget // len(out) - 1) + 1)
+        done[0] += len(out)
+        total[0] = max(total[0], done[0])
+        progress(done[0], total[0])
+        return out
+
+    return _map
 
 
 def _with(cfg, gains):
