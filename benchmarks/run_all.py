@@ -3,6 +3,8 @@
 Each benchmark script prints its own table and ends with one JSON line; this
 runs them one after the other (never in parallel: the machine has 2 cores and
 timings would disturb each other) and merges those lines into one.
+``bench_e2e.py`` comes last: the goal-table commands timed as whole
+processes, each beside a ``python -c "import numpy"`` baseline.
 """
 
 import json
@@ -12,7 +14,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ("bench_inner_loop.py", "bench_sweep.py", "bench_track.py")
+SCRIPTS = ("bench_inner_loop.py", "bench_sweep.py", "bench_track.py", "bench_e2e.py")
 
 
 def main() -> int:
