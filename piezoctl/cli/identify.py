@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from piezoctl.cli.app import ConfigArg, OutOpt, app, bounded, fail, load
+from piezoctl.cli.progress import make_progress
 from piezoctl.errors import PiezoctlError
 
 
@@ -90,7 +91,7 @@ def identify(
             who = "file"
         else:
             dev = open_device(device or "sim", cfg)
-            ident = identify_device(cfg, dev)
+            ident = identify_device(cfg, dev, make_progress("identify (sweep, fit)", "steps", False))
             who = str(dev.identity)
         folder = out or default_run_dir(cfg.source, "identify")
         write_identify_folder(folder, text, ident, device=who, data=None if data is None else str(data))

@@ -41,13 +41,15 @@ class Progress:
         self.terminal = sys.stderr.isatty() if terminal is None else terminal
         self.bar = None
         self.task = None
+        self.started = False
         self.t0 = self.last = clock()
 
     def __call__(self, done: int, total: int | None) -> None:
         now = self.clock()
-        if done == 0:
+        if done == 0 or not self.started:
             self._start(total, now)
-            return
+            if done == 0:
+                return
         if self.bar is not None:
             self.bar.update(self.task, completed=done, total=total)
         elif now - self.last >= self.every_s or done == total:
@@ -65,6 +67,7 @@ class Progress:
 
     def _start(self, total: int | None, now: float) -> None:
         self.stop()
+        self.started = True
         self.t0 = self.last = now
         if self.terminal:
             from rich.console import Console

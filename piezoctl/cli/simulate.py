@@ -9,6 +9,7 @@ import typer
 
 from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
 from piezoctl.cli.check import warn_if_unstable
+from piezoctl.cli.progress import make_progress
 from piezoctl.errors import PiezoctlError
 
 
@@ -26,12 +27,13 @@ def calibrate(
 
     try:
         cfg, text = load(config)
+        progress = make_progress("calibrate", "open-loop iterations", False)
         if device == "sim":
-            result = run_calibration(cfg)
+            result = run_calibration(cfg, progress=progress)
         else:
             from piezoctl.devices import open_device
 
-            result = run_calibration(cfg, open_device(device, cfg))
+            result = run_calibration(cfg, open_device(device, cfg), progress=progress)
         folder = out or default_run_dir(cfg.source, "calibrate")
         with staged_run_dir(folder) as tmp:
             (tmp / "config.yaml").write_text(text)

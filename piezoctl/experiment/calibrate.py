@@ -108,7 +108,7 @@ def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int
     return uniform_filter1d(acc / count, SMOOTH_POINTS, mode="wrap")
 
 
-def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
+def calibrate(cfg: Config, device: Device | None = None, progress=None) -> CalibrationResult:
     """Calibrate the static hysteresis of eq (5)-(6) on a device.
 
     Parameters
@@ -119,6 +119,8 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
     device : Device, optional
         Where to run the open-loop loops; default: the virtual stage of
         ``cfg.stage`` (with its drift only if ``calibration.include_drift``).
+    progress : callable, optional
+        ``progress(done, None)`` after each open-loop iteration (the count is not known ahead).
 
     Returns
     -------
@@ -146,6 +148,8 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
         finally:
             device.close()
         y_loop = _phase_average(y, w, dt, TWO_PI / w, m)
+        if progress is not None:
+            progress(it, None)
         y_min, y_max = float(y_loop.min()), float(y_loop.max())
         if abs(y_min - lo) <= tol and abs(y_max - (lo + trip)) <= tol:
             break

@@ -105,9 +105,17 @@ def record_sweep(cfg: Config, device: Device) -> Recording:
                      source=str(device.identity))
 
 
-def identify_device(cfg: Config, device: Device) -> Identification:
-    """Record a sweep on ``device`` and identify the model from it."""
-    return identify_recording(record_sweep(cfg, device), cfg.identification)
+def identify_device(cfg: Config, device: Device, progress=None) -> Identification:
+    """Record a sweep on ``device`` and identify the model from it (``progress(done, 2)`` per step)."""
+    if progress is not None:
+        progress(0, 2)
+    recording = record_sweep(cfg, device)
+    if progress is not None:
+        progress(1, 2)
+    ident = identify_recording(recording, cfg.identification)
+    if progress is not None:
+        progress(2, 2)
+    return ident
 
 
 def write_identify_folder(final_dir: Path, config_yaml: str, ident: Identification, *,
