@@ -91,16 +91,15 @@ def test_tracking_figure_plots_the_traces(rf):
     run = next(r for r in rf.runs if r.name == "proposed_w30")
     tr = run.traces
     fig = ft.tracking_figure(run)
-    left, right = fig.axes[:5], fig.axes[5:]
-    ax_x, ax_e, ax_u, ax_12, ax_3 = left
+    ax_x, z_x, ax_e, z_e, ax_u, ax_12, ax_3 = fig.axes
     t = tr["t"]
     for ax, key in ((ax_x, "x_d"), (ax_x, "x"), (ax_u, "u"), (ax_12, "u1"), (ax_12, "u2"), (ax_3, "u3")):
         assert is_subset_of_samples(ax, t, tr[key]), key  # the whole run, every peak kept
     # the zooms: exactly the samples of the last period
-    lo, hi = right[0].get_xlim()
+    lo, hi = z_x.get_xlim()
     sel = (t >= lo) & (t <= hi)
     assert hi == pytest.approx(t[-1]) and hi - lo == pytest.approx(run.period_s, rel=1e-3)
-    for ax, key in zip(right, ("x", "e", "u", "u1", "u3"), strict=True):
+    for ax, key in ((z_x, "x"), (z_x, "x_d"), (z_e, "e")):
         assert has_line(ax, t[sel], tr[key][sel]), key
     assert "(µm)" in ax_x.get_ylabel() and "(µm)" in ax_e.get_ylabel() and "(V)" in ax_u.get_ylabel()
     assert ax_3.get_xlabel() == "time t (s)"
@@ -110,7 +109,7 @@ def test_tracking_figure_plots_the_traces(rf):
     assert "u3" not in emk.traces
     fig = ft.tracking_figure(emk)
     labels = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
-    assert len(fig.axes) == 8 and not any("u_3" in x for x in labels)
+    assert len(fig.axes) == 6 and not any("u_3" in x for x in labels)
 
 
 def test_comparison_figure_overlays_and_zooms_at_a_peak(rf):
@@ -168,9 +167,9 @@ def test_mae_figure_lines_and_paper_values(rf):
     assert ax.get_xscale() == "log" and ax.get_yscale() == "log"
     for c in ("emk", "observer", "proposed"):
         ours = sorted((r["omega_rad_s"], r["mae_um"]) for r in rf.mae_rows if r["controller"] == c and r["key"] in grid)
-        assert has_line(ax, *zip(*ours))
+        assert has_line(ax, *zip(*ours, strict=True))
         paper = sorted((w, v) for w, v in EXPERIMENTAL_MAE_UM[c].items() if w in (10.0, 30.0))
-        assert has_line(ax, *zip(*paper))
+        assert has_line(ax, *zip(*paper, strict=True))
     assert_units(fig)
 
 

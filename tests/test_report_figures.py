@@ -31,8 +31,11 @@ def folder(tmp_path_factory, paper_cfg, paper_cal):
 @pytest.fixture(scope="module")
 def figures(folder):
     """Every figure of the folder's report, by name, drawn as write_report draws them."""
-    plan, _ = build.plan_figures(load_run_folder(folder))
-    out = {p.name: p.make() for p in plan}
+    rf = load_run_folder(folder)
+    plan, _ = build.plan_figures(rf)
+    runs = {f"tracking-{r.controller}-w{r.omega_rad_s:g}": r for r in grid_runs(rf.runs)}
+    # the tracking figures fresh: the report reuses one emptied layout per process (the pool test checks that)
+    out = {p.name: ft.tracking_figure(runs[p.name]) if p.name in runs else p.make() for p in plan}
     for fig in out.values():
         fig.canvas.draw()  # final layout: legends and limits as saved
     return out
@@ -80,11 +83,11 @@ def test_u3_has_its_own_axis_scaled_to_it(folder, figures):
     run = next(r for r in grid_runs(load_run_folder(folder).runs) if r.name == "proposed_w30")
     u3 = run.traces["u3"]
     fig = figures["tracking-proposed-w30"]
-    axes = [ax for ax in fig.axes if any(ln.get_label().startswith("$u_3$") for ln in ax.get_lines())]
+    axes = [ax for ax in fig.axes if "$u_3$" in ax.get_ylabel()]
     assert len(axes) == 1
     ax = axes[0]
-    assert {ln.get_label() for ln in ax.get_lines()} == {ln.get_label() for ln in ax.get_lines()
-                                                          if ln.get_label().startswith("$u_3$")}
+    (only,) = ax.get_lines()  # u3 alone on its axis
+    np.testing.assert_array_equal(only.get_ydata(), ft.minmax_envelope(run.traces["t"], u3)[1])
     lo, hi = ax.get_ylim()
     span = np.ptp(u3)
     assert 0 < span < 0.05 * np.ptp(run.traces["u"])  # on u's axis it would be a flat line ...
@@ -94,7 +97,7 @@ def test_u3_has_its_own_axis_scaled_to_it(folder, figures):
 def test_full_run_error_is_its_envelope_over_periods(folder, figures):
     run = next(r for r in grid_runs(load_run_folder(folder).runs) if r.name == "observer_w10")
     e, t = run.traces["e"], run.traces["t"]
-    ax = figures["tracking-observer-w10"].axes[1]
+    ax = figures["tracking-observer-w10"].axes[2]
     (band,) = ax.collections
     n = int(round(run.period_s / (t[1] - t[0])))
     p = e.size // n
@@ -106,7 +109,7 @@ def test_full_run_error_is_its_envelope_over_periods(folder, figures):
 
 
 def _legend_covers(ax, leg) -> int:
-    """Points of the axes' lines (densified along segments) inside the legend's box, display coords."""
+    """Points of the axes' lines (densified) inside the legend's box, and of the box inside filled bands."""
     box = leg.get_window_extent()
     n = 0
     for ln in ax.get_lines():
@@ -116,6 +119,11 @@ def _legend_covers(ax, leg) -> int:
             xy = (xy[:-1] * (1 - s) + xy[1:] * s).reshape(-1, 2)
         n += int(np.count_nonzero((xy[:, 0] > box.x0) & (xy[:, 0] < box.x1) & (xy[:, 1] > box.y0)
                                   & (xy[:, 1] < box.y1)))
+    gx, gy = np.meshgrid(np.linspace(box.x0, box.x1, 12), np.linspace(box.y0, box.y1, 8))
+    inside_box = np.column_stack([gx.ravel(), gy.ravel()])
+    for coll in ax.collections:  # filled bands: no point of the legend box inside them
+        for path in coll.get_paths():
+            n += int(np.count_nonzero(coll.get_transform().transform_path(path).contains_points(inside_box)))
     return n
 
 
@@ -161,6 +169,13 @@ def test_place_legend_takes_a_free_corner_or_goes_outside():
     ax2.set_ylim(0, 1)
     leg2 = place_legend(ax2, raise_top=False)
     assert leg2.get_window_extent().x0 >= ax2.get_window_extent().x1
+    fig3 = new_figure(6.0, 4.0)  # a filled band over the whole width: the legend goes above it, not on it
+    ax3 = fig3.subplots()
+    ax3.fill_between(x, -1.0, 1.0, alpha=0.3, label="band")
+    ax3.set_xlim(0, 1)
+    ax3.set_ylim(-1.05, 1.05)
+    leg3 = place_legend(ax3)
+    assert _legend_covers(ax3, leg3) == 0 and ax3.get_ylim()[1] > 1.05
 
 
 # -- colours ------------------------------------------------------------------------------

@@ -30,6 +30,8 @@ from piezoctl.report.style import display_name, set_omegas
 FORMATS = ("png", "svg", "pdf")
 DPI = 150
 MIME = {"png": "image/png", "svg": "image/svg+xml"}
+#: zlib level 3 instead of 6: a third of the encoding time for ~10 % larger files.
+SAVE_OPTIONS = {"png": {"pil_kwargs": {"compress_level": 3}}}
 
 
 @dataclass
@@ -137,7 +139,7 @@ def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
             "Tracking runs", f"tracking-{r.controller}-w{_slug(r.omega_rad_s)}",
             f"{display_name(r.controller)} at {r.omega_rad_s:g} rad/s: reference and output, tracking error "
             f"(min..max and mean |e| per period over the run), control input{parts}; left the whole run, right "
-            "its last period (Fig 6, 10-12).", lambda r=r: ft.tracking_figure(r)))
+            "its last period (Fig 6, 10-12).", lambda r=r: ft.tracking_figure(r, reuse=True)))
         if set(ft.TIMING_DATASETS) & names:
             plan.append(PlannedFigure("Tracking runs", f"timing-{r.controller}-w{_slug(r.omega_rad_s)}",
                                       f"Real-time timing of {r.name}: lateness and compute time per sample.",
@@ -174,7 +176,7 @@ def _dataset_names(run) -> set:
 
 def _encode(fig, fmt: str, path: Path) -> str:
     """Save ``fig`` to ``path`` and return a data URI for the page (PNG for a PDF)."""
-    fig.savefig(path, format=fmt, dpi=DPI)
+    fig.savefig(path, format=fmt, dpi=DPI, **SAVE_OPTIONS.get(fmt, {}))
     if fmt in MIME:
         data, mime = path.read_bytes(), MIME[fmt]
     else:
@@ -208,7 +210,8 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
     try:
         fig = p.make()
         uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
-        fig.clear()
+        if not getattr(fig, "piezoctl_reused", False):  # a reused layout is emptied by its next use
+            fig.clear()
         del fig
     finally:
         if enabled:

@@ -77,9 +77,49 @@ def _zoomed(ax, t, y, lo, hi, **kwargs):
     return ax.plot(t[sel], y[sel], **kwargs)
 
 
+#: Tracking-figure layouts already built in this process, by their rows (see ``reuse``).
+_LAYOUTS: dict[tuple, Figure] = {}
+
+
+def _tracking_layout(rows: list[tuple[str, str]], reuse: bool) -> Figure:
+    """The tracking figure's empty axes: built once per layout and emptied for each run when ``reuse``.
+
+    A new Axes costs ~25 ms and its ticks ~3 ms each to create; an emptied one
+    keeps them.  The emptied figure is marked ``piezoctl_reused`` (whoever saves
+    it must not ``clear()`` it).
+    """
+    key = tuple(k for k, _ in rows)
+    fig = _LAYOUTS.get(key) if reuse else None
+    if fig is not None:
+        for ax in fig.axes:
+            for artist in [*ax.lines, *ax.collections, *ax.patches, *ax.texts]:
+                artist.remove()
+            if ax.get_legend() is not None:
+                ax.get_legend().remove()
+            ax.set_title("")
+            ax.relim()
+            ax.set_autoscale_on(True)
+        return fig
+    n = 2 + len(rows)
+    height = 1.8 * n + 1.1
+    fig = new_figure(10.0, height, top_in=0.5, left_in=0.85)
+    gap_in = 0.55  # between the zoomed rows (their time labels) and the rows below
+    outer = fig.add_gridspec(2, 1, height_ratios=[2.0, len(rows)], hspace=gap_in / ((height - 1.05 - gap_in) / 2))
+    top = outer[0].subgridspec(2, 2, width_ratios=[2.5, 1.0], hspace=0.16, wspace=0.2)
+    bottom = outer[1].subgridspec(len(rows), 1, hspace=0.16)
+    for i in range(2):
+        fig.add_subplot(top[i, 0]), fig.add_subplot(top[i, 1])
+    for i in range(len(rows)):
+        fig.add_subplot(bottom[i, 0])
+    if reuse:
+        fig.piezoctl_reused = True
+        _LAYOUTS[key] = fig
+    return fig
+
+
 @styled
-def tracking_figure(run: TrackingRun) -> Figure:
-    """One run over its whole length (left) and over its last period (right) (Fig 6, 10-12).
+def tracking_figure(run: TrackingRun, reuse: bool = False) -> Figure:
+    """One run over its whole length, with its last period zoomed (Fig 6, 10-12).
 
     Parameters
     ----------
@@ -91,47 +131,58 @@ def tracking_figure(run: TrackingRun) -> Figure:
     Returns
     -------
     Figure
-        Rows: position (reference and output), tracking error (the whole
-        run as the min..max band and mean |e| per period), u, the parts of u.
-        Left column: the whole run, the zoomed period shaded; right: that
-        period sample by sample.
+        Rows: position (reference and output) and tracking error (the whole
+        run as the min..max band and mean |e| per period), each beside its
+        last period sample by sample (shaded on the left); then u and the
+        parts of u over the whole run.  With ``reuse``, the same Figure
+        object (emptied) for every run of the same layout in this process:
+        save it before drawing the next.
     """
     tr = run.traces
     t = tr["t"]
-    rows = [("x", X_LABEL), ("e", E_LABEL), ("u", U_LABEL)]
+    rows = [("u", U_LABEL)]
     if "u1" in tr or "u2" in tr:
         rows.append(("u12", "$u_1$, $u_2$ (V)"))
     if "u3" in tr:
-        rows.append(("u3", "$u_3$ (V)"))
-    n = len(rows)
-    fig = new_figure(10.0, 1.85 * n + 0.9, top_in=0.5, left_in=0.85, hspace=0.18, wspace=0.22)
-    gs = fig.add_gridspec(n, 2, width_ratios=[2.5, 1.0])
-    left = [fig.add_subplot(gs[i, 0]) for i in range(n)]
-    right = [fig.add_subplot(gs[i, 1]) for i in range(n)]
-    for col in (left, right):
-        for ax in col[:-1]:
-            ax.sharex(col[-1])
-            ax.tick_params(labelbottom=False)
+        rows.append(("u3", "$u_3$ learning (V)"))
+    fig = _tracking_layout(rows, reuse)
+    ax_x, z_x, ax_e, z_e, *lower = fig.axes
     lo, hi = last_period(run)
     c = color(run.controller)
-    for (key, ylabel), ax, z in zip(rows, left, right, strict=True):
-        _tracking_row(ax, z, key, tr, run, lo, hi, c)
+    _tracking_row(ax_x, z_x, "x", tr, run, lo, hi, c)
+    _tracking_row(ax_e, z_e, "e", tr, run, lo, hi, c)
+    for (key, _), ax in zip(rows, lower, strict=True):
+        _tracking_row(ax, None, key, tr, run, lo, hi, c)
+    for ax, (_, ylabel) in zip([ax_x, ax_e, *lower], [("x", X_LABEL), ("e", E_LABEL), *rows], strict=True):
         ax.set_ylabel(ylabel)
+        ax.set_xlim(t[0], t[-1])
+    for ax in (ax_x, ax_e):
         ax.axvspan(lo, hi, color="#999999", alpha=0.15, lw=0)
-    left[0].set_title(_title(run) + ": the whole run")
-    right[0].set_title("last period (shaded, left)")
-    left[-1].set_xlabel(T_LABEL)
-    right[-1].set_xlabel(T_LABEL)
-    left[-1].set_xlim(t[0], t[-1])
-    right[-1].set_xlim(lo, hi)
-    right[-1].tick_params(axis="x", labelrotation=30)
-    for ax in left + right:  # last: the limits are final
+    for ax in (ax_x, z_x, *lower[:-1]):
+        ax.tick_params(labelbottom=False)
+    for z in (z_x, z_e):
+        z.set_xlim(lo, hi)
+    z_e.tick_params(axis="x", labelrotation=30)
+    ax_x.set_title(_title(run) + ": the whole run")
+    z_x.set_title("last period (shaded, left)")
+    lower[-1].set_xlabel(T_LABEL)
+    tidy_ticks(fig)
+    for ax in fig.axes:  # last: the limits are final
         place_legend(ax, fontsize=7.5)
     return fig
 
 
+def tidy_ticks(fig, nbins: int = 4) -> None:
+    """At most ``nbins`` intervals on each linear y-axis: legible, and half the tick labels to lay out."""
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in fig.axes:
+        if ax.get_yscale() == "linear":
+            ax.yaxis.set_major_locator(MaxNLocator(nbins=nbins))
+
+
 def _tracking_row(ax, z, key: str, tr: dict, run: TrackingRun, lo: float, hi: float, c: str) -> None:
-    """One row of :func:`tracking_figure`: the whole run on ``ax``, the last period on ``z``."""
+    """One row of :func:`tracking_figure`: the whole run on ``ax``, the last period on ``z`` (if any)."""
     t = tr["t"]
     if key == "x":
         line(ax, t, tr["x_d"], color=COLORS["reference"], lw=1.4, label="reference $x_d$")
@@ -142,15 +193,15 @@ def _tracking_row(ax, z, key: str, tr: dict, run: TrackingRun, lo: float, hi: fl
         envelope_band(ax, t, tr["e"], run.period_s, c, label="min..max of e per period",
                       mean_label="mean |e| per period")
         ax.axhline(0.0, color="#888888", lw=0.6)
-        _zoomed(z, t, tr["e"], lo, hi, color=c, lw=0.9, label="$e = x - x_d$")
+        _zoomed(z, t, tr["e"], lo, hi, color=c, lw=0.9)
     elif key == "u":
-        line(ax, t, tr["u"], color="#444444", lw=0.8, label="u")
-        _zoomed(z, t, tr["u"], lo, hi, color="#444444", lw=1.0)
+        line(ax, t, tr["u"], color="#444444", lw=0.8)
+    elif key == "u3":  # one line: its y-label names it (a legend costs ~40 ms to draw)
+        line(ax, t, tr["u3"], color=PART_COLORS["u3"], lw=0.8, label="_" + PART_LABELS["u3"])
     else:
-        for p in ("u1", "u2") if key == "u12" else ("u3",):
+        for p in ("u1", "u2"):
             if p in tr:
                 line(ax, t, tr[p], color=PART_COLORS[p], lw=0.8, label=PART_LABELS[p])
-                _zoomed(z, t, tr[p], lo, hi, color=PART_COLORS[p], lw=1.0)
 
 
 def peak_window(run: TrackingRun, half_width_frac: float = 0.06) -> tuple[float, float]:
@@ -254,6 +305,7 @@ def comparison_figure(runs: Sequence[TrackingRun]) -> Figure:
     z_e.set_xlabel(T_LABEL)
     for z in (z_x, z_e):
         z.tick_params(axis="x", labelrotation=30)
+    tidy_ticks(fig)
     return fig
 
 

@@ -119,7 +119,7 @@ _CORNERS = ("upper right", "upper left", "lower right", "lower left", "center ri
 
 
 def _data_points(ax) -> np.ndarray:
-    """Display coordinates of the axes' lines and filled areas, lines densified (N, 2)."""
+    """Display coordinates of the axes' lines (densified) and of filled areas (outline and inside), (N, 2)."""
     pts = []
     for line in ax.get_lines():
         xy = np.asarray(line.get_xydata(), dtype=float)
@@ -131,10 +131,16 @@ def _data_points(ax) -> np.ndarray:
             seg = np.linspace(0.0, 1.0, 24)[:, None, None]
             xy = (xy[:-1] * (1 - seg) + xy[1:] * seg).reshape(-1, 2)
         pts.append(xy)
-    for coll in ax.collections:
-        for path in coll.get_paths():
-            v = coll.get_transform().transform(path.vertices)
-            pts.append(v[np.all(np.isfinite(v), axis=1)])
+    if ax.collections:  # filled areas (bands): their outline and a grid of points inside them
+        box = ax.get_window_extent()
+        gx, gy = np.meshgrid(np.linspace(box.x0, box.x1, 60), np.linspace(box.y0, box.y1, 40))
+        grid = np.column_stack([gx.ravel(), gy.ravel()])
+        for coll in ax.collections:
+            for path in coll.get_paths():
+                path = coll.get_transform().transform_path(path)
+                v = path.vertices
+                pts.append(v[np.all(np.isfinite(v), axis=1)])
+                pts.append(grid[path.contains_points(grid)])
     return np.concatenate(pts) if pts else np.zeros((0, 2))
 
 
