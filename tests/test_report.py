@@ -109,7 +109,7 @@ def test_tracking_figure_plots_the_traces(rf):
     assert "u3" not in emk.traces
     fig = ft.tracking_figure(emk)
     labels = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
-    assert len(fig.axes) == 6 and not any("u_3" in x for x in labels)
+    assert len(fig.axes) == 6 and not any("u₃" in x for x in labels)
 
 
 def test_comparison_figure_overlays_and_zooms_at_a_peak(rf):

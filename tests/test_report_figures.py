@@ -83,7 +83,7 @@ def test_u3_has_its_own_axis_scaled_to_it(folder, figures):
     run = next(r for r in grid_runs(load_run_folder(folder).runs) if r.name == "proposed_w30")
     u3 = run.traces["u3"]
     fig = figures["tracking-proposed-w30"]
-    axes = [ax for ax in fig.axes if "$u_3$" in ax.get_ylabel()]
+    axes = [ax for ax in fig.axes if "u₃" in ax.get_ylabel()]
     assert len(axes) == 1
     ax = axes[0]
     (only,) = ax.get_lines()  # u3 alone on its axis

@@ -28,7 +28,7 @@ from piezoctl.report.openloop import calibration_open_loop, config_from_text, op
 from piezoctl.report.style import display_name, set_omegas
 
 FORMATS = ("png", "svg", "pdf")
-DPI = 150
+DPI = 120  # 1200 px across the widest figure: crisp on screen, a third fewer pixels to draw than 150
 MIME = {"png": "image/png", "svg": "image/svg+xml"}
 #: zlib level 3 instead of 6: a third of the encoding time for ~10 % larger files.
 SAVE_OPTIONS = {"png": {"pil_kwargs": {"compress_level": 3}}}

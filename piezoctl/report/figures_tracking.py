@@ -32,8 +32,9 @@ from piezoctl.report.style import (
     styled,
 )
 
-PART_LABELS = {"u1": "$u_1$ state feedback (eq 19)", "u2": "$u_2$ hysteresis feedforward (eq 20)",
-               "u3": "$u_3$ repetitive learning (eq 21)"}
+#: Plain Unicode, not mathtext: parsing "$u_1$" costs ~12 ms a label at every draw.
+PART_LABELS = {"u1": "u₁ state feedback (eq 19)", "u2": "u₂ hysteresis feedforward (eq 20)",
+               "u3": "u₃ repetitive learning (eq 21)"}
 
 
 def headroom(ax, frac: float = 0.22) -> None:
@@ -142,9 +143,9 @@ def tracking_figure(run: TrackingRun, reuse: bool = False) -> Figure:
     t = tr["t"]
     rows = [("u", U_LABEL)]
     if "u1" in tr or "u2" in tr:
-        rows.append(("u12", "$u_1$, $u_2$ (V)"))
+        rows.append(("u12", "u₁, u₂ (V)"))
     if "u3" in tr:
-        rows.append(("u3", "$u_3$ learning (V)"))
+        rows.append(("u3", "u₃ learning (V)"))
     fig = _tracking_layout(rows, reuse)
     ax_x, z_x, ax_e, z_e, *lower = fig.axes
     lo, hi = last_period(run)
@@ -185,8 +186,8 @@ def _tracking_row(ax, z, key: str, tr: dict, run: TrackingRun, lo: float, hi: fl
     """One row of :func:`tracking_figure`: the whole run on ``ax``, the last period on ``z`` (if any)."""
     t = tr["t"]
     if key == "x":
-        line(ax, t, tr["x_d"], color=COLORS["reference"], lw=1.4, label="reference $x_d$")
-        line(ax, t, tr["x"], color=c, lw=0.9, ls="--", label="output $x$")
+        line(ax, t, tr["x_d"], color=COLORS["reference"], lw=1.4, label="reference x_d")
+        line(ax, t, tr["x"], color=c, lw=0.9, ls="--", label="output x")
         _zoomed(z, t, tr["x_d"], lo, hi, color=COLORS["reference"], lw=1.6)
         _zoomed(z, t, tr["x"], lo, hi, color=c, lw=1.1, ls="--")
     elif key == "e":
@@ -280,7 +281,7 @@ def comparison_figure(runs: Sequence[TrackingRun]) -> Figure:
     z_x, z_e = fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
     ax_e.sharex(ax_x)
     ref = runs[0].traces
-    line(ax_x, ref["t"], ref["x_d"], color=COLORS["reference"], lw=1.8, ls=":", label="reference $x_d$", zorder=4)
+    line(ax_x, ref["t"], ref["x_d"], color=COLORS["reference"], lw=1.8, ls=":", label="reference x_d", zorder=4)
     for r in runs:
         tr = r.traces
         mae = r.metric("mae_um")
@@ -340,7 +341,7 @@ def loops_figure(open_loop: OpenLoop | None, closed: TrackingRun) -> Figure:
     tr = closed.traces
     ax.plot(tr["x_d"], tr["x"], color=color(closed.controller), lw=1.0)
     lim = [float(min(tr["x_d"].min(), tr["x"].min())), float(max(tr["x_d"].max(), tr["x"].max()))]
-    ax.plot(lim, lim, color="#888888", lw=0.8, ls="--", label="$x = x_d$")
+    ax.plot(lim, lim, color="#888888", lw=0.8, ls="--", label="x = x_d")
     dev = float(np.max(np.abs(tr["x"] - tr["x_d"])))
     ax.plot([], [], ls="none", label=f"max |x − x_d| = {dev:.3g} µm")
     ax.set_aspect("equal", adjustable="datalim")
