@@ -38,7 +38,8 @@ def _report(result) -> dict:
 def compare(
     config: ConfigArg = None,
     omega: Annotated[str | None, typer.Option(
-        "--omega", "-w", metavar="LIST", help="Angular velocities, rad/s, comma-separated (10,30,50). Default: the config's.",
+        "--omega", "-w", metavar="LIST",
+        help="Angular velocities, rad/s, comma-separated (10,30,50). Default: the config's.",
         show_default=False)] = None,
     controllers: Annotated[str | None, typer.Option(
         "--controllers", "-c", metavar="LIST", help="Controllers, comma-separated (emk,observer,proposed). "
@@ -47,8 +48,9 @@ def compare(
         "--duration", "-d", callback=bounded("duration", "s", 1e-3, 3600.0),
         help="Run length, s (0.001..3600). Default: the config's.")] = None,
     sets: Annotated[list[str] | None, typer.Option(
-        "--set", metavar="PATH=V1,V2,...", help="Sweep a config value: PATH=V1,V2,... (proposed.kp=3000,6000 is gains.proposed.kp; "
-                      "any dotted path such as stage.noise_v=0,1e-3). Repeat for a cartesian product.",
+        "--set", metavar="PATH=V1,V2,...",
+        help="Sweep a config value: PATH=V1,V2,... (proposed.kp=3000,6000 is gains.proposed.kp; "
+             "any dotted path such as stage.noise_v=0,1e-3). Repeat for a cartesian product.",
         show_default=False)] = None,
     scheduler: Annotated[str | None, typer.Option(
         "--scheduler", metavar="WHERE", help="Where runs execute: processes (a local process pool, default), serial, "

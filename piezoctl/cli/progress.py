@@ -14,6 +14,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
+from typing import Any
 
 import typer
 
@@ -39,8 +40,8 @@ class Progress:
                  terminal: bool | None = None) -> None:
         self.label, self.unit, self.every_s, self.clock = label, unit, every_s, clock
         self.terminal = sys.stderr.isatty() if terminal is None else terminal
-        self.bar = None
-        self.task = None
+        self.bar: Any = None
+        self.task: Any = None
         self.started = False
         self.t0 = self.last = clock()
 

@@ -18,6 +18,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from piezoctl.errors import DataError
 from piezoctl.report import figures_model as fm
@@ -41,7 +42,7 @@ class PlannedFigure:
     section: str
     name: str
     caption: str
-    make: Callable[[], object]
+    make: Callable[[], Any]
 
 
 def _slug(x: float) -> str:
@@ -108,6 +109,7 @@ def _plan_identification(rf: RunFolder, plan: list[PlannedFigure]) -> None:
 def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: dict, plan: list[PlannedFigure]) -> set:
     """The calibration's figures; returns the ω (rad/s) they show."""
     h = rf.hysteresis
+    assert h is not None
     cal = calibration_open_loop(h)
     extra = []
     if cfg is not None and rf.device.startswith("sim"):
@@ -222,7 +224,7 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
     return index, uri
 
 
-def _draw_all(plan: list[PlannedFigure], fmt: str, stage: Path, make_pool: Callable[[], object] | None,
+def _draw_all(plan: list[PlannedFigure], fmt: str, stage: Path, make_pool: Callable[[], Any] | None,
               progress: Callable[[int, int], None] | None) -> list[str]:
     """Data URIs of every planned figure, in plan order, drawn on a pool when one is worth it."""
     _PLAN[:] = plan
@@ -246,7 +248,7 @@ def _draw_all(plan: list[PlannedFigure], fmt: str, stage: Path, make_pool: Calla
     return uris
 
 
-def write_report(run_dir: Path, fmt: str = "png", *, make_pool: Callable[[], object] | None = None,
+def write_report(run_dir: Path, fmt: str = "png", *, make_pool: Callable[[], Any] | None = None,
                  progress: Callable[[int, int], None] | None = None) -> Path:
     """Write ``run_dir/report.html`` and ``run_dir/figures/`` for any run folder.
 

@@ -95,8 +95,9 @@ def _tracking_layout(rows: list[tuple[str, str]], reuse: bool) -> Figure:
         for ax in fig.axes:
             for artist in [*ax.lines, *ax.collections, *ax.patches, *ax.texts]:
                 artist.remove()
-            if ax.get_legend() is not None:
-                ax.get_legend().remove()
+            legend = ax.get_legend()
+            if legend is not None:
+                legend.remove()
             ax.set_title("")
             ax.relim()
             ax.set_autoscale_on(True)
@@ -113,7 +114,7 @@ def _tracking_layout(rows: list[tuple[str, str]], reuse: bool) -> Figure:
     for i in range(len(rows)):
         fig.add_subplot(bottom[i, 0])
     if reuse:
-        fig.piezoctl_reused = True
+        fig.piezoctl_reused = True  # type: ignore[attr-defined]
         _LAYOUTS[key] = fig
     return fig
 
