@@ -13,6 +13,7 @@ $(BIN)/piezoctl: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(PIP) --upgrade pip
 	$(PIP) -e .
+	$(BIN)/piezoctl warm-up
 	touch $@
 
 install: $(BIN)/piezoctl

@@ -14,6 +14,7 @@ from piezoctl.cli import (  # noqa: F401  (register commands)
     simulate,
     track,
     tune,
+    warmup,
 )
 from piezoctl.cli.app import app
 

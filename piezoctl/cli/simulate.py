@@ -10,6 +10,7 @@ import typer
 
 from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
 from piezoctl.cli.check import warn_if_memory_grows, warn_if_unstable
+from piezoctl.cli.progress import make_progress
 from piezoctl.errors import PiezoctlError
 
 
@@ -34,6 +35,7 @@ def calibrate(
         if out is not None:
             check_new_dir(out)  # before calibrating: a bad --out costs nothing
         cfg, text = load(config)
+        progress = make_progress("calibrate", "open-loop iterations", False)
         dev = None
         if device != "sim":
             from piezoctl.devices import open_device
@@ -46,7 +48,7 @@ def calibrate(
             result = merged.calibration
             cfg = replace(cfg, model=merged.merged)
         else:
-            result = run_calibration(cfg, dev)
+            result = run_calibration(cfg, dev, progress=progress)
         folder = out or default_run_dir(cfg.source, "calibrate")
         with staged_run_dir(folder) as tmp:
             (tmp / "config.yaml").write_text(text)

@@ -24,8 +24,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
-from scipy.signal import lfilter
 
 from piezoctl import __version__
 from piezoctl.config.schema import Config
@@ -113,10 +111,12 @@ def _phase_average(y: np.ndarray, omega: float, dt: float, skip_s: float, m: int
         count += 1
     if count == 0:
         raise SimulationError("calibration recorded no complete steady period; raise calibration.periods")
+    from scipy.ndimage import uniform_filter1d  # lazily: only a calibration pays for scipy.ndimage
+
     return uniform_filter1d(acc / count, SMOOTH_POINTS, mode="wrap"), count
 
 
-def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
+def calibrate(cfg: Config, device: Device | None = None, progress=None) -> CalibrationResult:
     """Calibrate the static hysteresis of eq (5)-(6) on a device.
 
     Parameters
@@ -127,6 +127,8 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
     device : Device, optional
         Where to run the open-loop loops; default: the virtual stage of
         ``cfg.stage`` (with its drift only if ``calibration.include_drift``).
+    progress : callable, optional
+        ``progress(done, None)`` after each open-loop iteration (the count is not known ahead).
 
     Returns
     -------
@@ -152,6 +154,8 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
         u_cmd = u_lo + u_span * s_t  # clamped by the guard while iterating; refused if the result needs it
         y = drive_open_loop(device, u_cmd, limits).y_v
         y_loop, averaged = _phase_average(y, w, dt, TWO_PI / w, m)
+        if progress is not None:
+            progress(it, None)
         y_min, y_max = float(y_loop.min()), float(y_loop.max())
         if abs(y_min - lo) <= tol and abs(y_max - (lo + trip)) <= tol:
             refuse_outside(u_cmd, limits, f"calibration of the {cfg.reference.trip_um:g} µm trip")
@@ -210,6 +214,8 @@ def simulate_model8(a1: float, a2: float, b: float, dt: float, u: np.ndarray, h:
         x, sensor V.
     """
     den = [1.0, -(2.0 - a1 * dt), 1.0 - a1 * dt + a2 * dt * dt]
+    from scipy.signal import lfilter  # lazily: only a calibration pays for scipy.signal
+
     return lfilter([0.0, 0.0, dt * dt], den, b * np.asarray(u) + h + d)
 
 

@@ -29,9 +29,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
-
 from piezoctl.errors import DataError
+from piezoctl.jit import njit
 from piezoctl.models.plant import zoh_block
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from piezoctl.config.schema import ModelParams
 
@@ -66,6 +65,8 @@ def zoh_block(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.
     phi : ndarray, shape (n, n)
     gamma : ndarray, shape (n,)
     """
+    from scipy.linalg import expm  # here, not at import: a simulation needs only the closed form
+
     n = a.shape[0]
     big = np.zeros((n + 1, n + 1))
     big[:n, :n] = a * tau
@@ -75,7 +76,7 @@ def zoh_block(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.
 
 
 def zoh_discretize(a1: float, a2: float, dt_s: float) -> SampledPlant:
-    """Exact ZOH discretisation via the augmented matrix exponential.
+    """Exact ZOH discretisation of the model (the matrix exponential in closed form).
 
     Parameters
     ----------
@@ -90,8 +91,25 @@ def zoh_discretize(a1: float, a2: float, dt_s: float) -> SampledPlant:
     -------
     SampledPlant
     """
-    phi, gamma = zoh_block(state_matrix(a1, a2), np.array([0.0, 1.0]), dt_s)
-    return SampledPlant(phi=phi, gamma=gamma, dt_s=float(dt_s))
+    t = float(dt_s)
+    if a2 * t * t < 1e-3:
+        # Γ's closed form below cancels (1 - Φ11 - a1 Φ01 ≈ a2 t²/2): the general method.
+        phi, gamma = zoh_block(state_matrix(a1, a2), np.array([0.0, 1.0]), t)
+        return SampledPlant(phi=phi, gamma=gamma, dt_s=t)
+    # exp(A t) of a 2x2 matrix in closed form (Cayley-Hamilton): with σ = tr(A)/2 = -a1/2 and
+    # q = sqrt(σ² - det A) (imaginary when underdamped), exp(A t) = e^{σt} [cosh(qt) I + sinh(qt)/q (A - σI)],
+    # and Γ = A⁻¹ (Φ - I) [0, 1]ᵀ.  Written out so that a simulation does not import scipy.linalg
+    # (~0.2 s of start-up); agrees with scipy.linalg.expm to ~1e-12 (tests/test_stage.py).
+    sigma = -0.5 * a1
+    qt = np.sqrt(complex(sigma * sigma - a2)) * t
+    if abs(qt) < 1e-4:  # near critical damping: the series, exact to rounding here
+        c, s_over_q = 1.0 + qt * qt / 2.0, t * (1.0 + qt * qt / 6.0)
+    else:
+        c, s_over_q = np.cosh(qt), np.sinh(qt) / qt * t
+    a = state_matrix(a1, a2)
+    phi = (np.exp(sigma * t) * (c * np.eye(2) + s_over_q * (a - sigma * np.eye(2)))).real
+    gamma = np.array([(1.0 - phi[1, 1] - a1 * phi[0, 1]) / a2, phi[0, 1]])
+    return SampledPlant(phi=phi, gamma=gamma, dt_s=t)
 
 
 def natural_frequency(model: ModelParams) -> tuple[float, float]:
