@@ -177,13 +177,14 @@ def learning_io(gains: GainSet, model: ModelParams, dt_s: float,
     idx = list(ctrl.probe_indices)
     n = 2 + len(idx)
     i_fhat = PARTS.index("f_hat")
+    kernel = python_kernel(ctrl.kernel)  # a few dozen calls: the interpreter, not numba's start-up
 
     def step(v: np.ndarray, w: float) -> tuple[np.ndarray, float]:
         ctrl.reset()
         ctrl.set_steady()
         ctrl.state[idx] = v[2:]
         mem = np.full(ctrl.memory.size, float(w))  # every stored sample w: the read-back is w
-        u = ctrl.kernel(ctrl.params, ctrl.state, mem, ctrl.table, v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
+        u = kernel(ctrl.params, ctrl.state, mem, ctrl.table, v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
         xv = zoh.phi @ v[:2] + zoh.gamma * (plant.b * u)
         return np.concatenate([xv, ctrl.state[idx]]), float(ctrl.parts[i_fhat])
 
