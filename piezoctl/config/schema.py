@@ -356,8 +356,16 @@ class DeviceConfig:
     cpu : int
         CPU the loop is pinned to; −1: the last CPU allowed.
     fault_latch : str
-        File holding a latched fault; empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
+        File holding the latched faults (one per device); empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
         else ``~/.local/state/piezoctl/fault.latch``.
+    max_stall_ms : float or None
+        Longest a sample may wait before the loop picks it up, ms; None: the
+        device kind's default (hardware one ΔT, simulated 50 ms).
+    max_consecutive_missed : int or None
+        Most outputs missed in a row; None: the kind's default (hardware 0, simulated 500).
+    max_missed_fraction : float or None
+        Largest share of missed outputs over the session, 0..1; None: the kind's
+        default (hardware 0, simulated 0.05).
     """
 
     ai_subdevice: int = 0
@@ -396,6 +404,9 @@ class DeviceConfig:
     rt_priority: int = 80
     cpu: int = -1
     fault_latch: str = ""
+    max_stall_ms: float | None = None
+    max_consecutive_missed: int | None = None
+    max_missed_fraction: float | None = None
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,8 @@ DEVICE_KEYS = ("ai_subdevice", "ai_channel", "ai_range", "ai_range_v", "ai_bits"
                "settle_s", "travel_margin_um", "following_error_um", "following_error_s",
                "saturation_s", "stuck_samples", "stuck_du_v", "read_timeout_s",
                "overrun_budget", "grace_s", "pace", "latency_samples", "realtime",
-               "rt_priority", "cpu", "fault_latch")
+               "rt_priority", "cpu", "fault_latch", "max_stall_ms", "max_consecutive_missed",
+               "max_missed_fraction")
 
 
 def _device(section: Section | None):
@@ -79,7 +80,18 @@ def _device(section: Section | None):
         rt_priority=section.integer("rt_priority", d.rt_priority, Interval(lo=1, hi=99)),
         cpu=section.integer("cpu", d.cpu, Interval(lo=-1)),
         fault_latch=latch,
+        max_stall_ms=_nullable(section, "max_stall_ms", NON_NEGATIVE),
+        max_consecutive_missed=_nullable(section, "max_consecutive_missed", Interval(lo=0), integer=True),
+        max_missed_fraction=_nullable(section, "max_missed_fraction", Interval(lo=0, hi=1)),
     )
+
+
+def _nullable(section: Section, key: str, rule, integer: bool = False):
+    """A number that may be ``null`` (the device kind's default): None when absent or null."""
+    node = section.nodes.get(key)
+    if node is None or node.tag == "tag:yaml.org,2002:null":
+        return None
+    return section.integer(key, None, rule) if integer else section.number(key, None, rule)
 
 
 COMPARE_KEYS = ("controllers", "sweep", "executor", "workers", "thresholds", "traces",

@@ -23,6 +23,7 @@ from piezoctl.errors import ConfigError, PiezoctlError
 
 if TYPE_CHECKING:  # pragma: no cover
     from piezoctl.config.schema import Config
+    from piezoctl.devices.clock import Clock
 
 
 class DeviceError(PiezoctlError, OSError):
@@ -47,6 +48,29 @@ class DeviceLimits:
     u_max_v: float
     x_min_v: float
     x_max_v: float
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a device can do, declared by the device (never probed from its name).
+
+    Attributes
+    ----------
+    paced : bool
+        True when ``read_v`` delivers the samples of a hardware-timed
+        acquisition in order (a FIFO: it blocks until the next sample, and
+        :meth:`SessionDevice.backlog` says how many more wait); False when the
+        session paces itself on the device's clock.
+    latency_samples : int
+        Samples between an AO write and the amplifier seeing it (0: at once).
+    simulated : bool
+        No stage behind it (``sim``, ``mock``): a fault cannot hurt hardware,
+        and the session's late-cycle policy defaults to the tolerant one.
+    """
+
+    paced: bool
+    latency_samples: int = 0
+    simulated: bool = False
 
 
 @runtime_checkable
@@ -105,17 +129,34 @@ class OutputChannel(Protocol):
 class SessionDevice(Device, Protocol):
     """A device a real-time ``track`` session can run on (``mock``, ``comedi``).
 
+    After :meth:`open` returns, ``read_v`` and ``write_v`` run without
+    compiling anything (numba kernels are warmed by ``open``), so that no
+    watchdog is armed before the code it watches is ready.
+
     Attributes
     ----------
-    paced : bool
-        True when ``read_v`` blocks until the next sample (the card's timed
-        acquisition paces the loop); False when the session paces itself.
+    name : str
+        Short, stable name of the device (``sim``, ``mock``, ``mock:realtime``,
+        ``comedi:/dev/comedi0``): the key of its fault latch.
+    capabilities : Capabilities
+        Valid after :meth:`open` (a card may refuse the timed acquisition).
+    clock : Clock
+        The clock the device's samples are timed on; the session paces,
+        timestamps and watches on it.
     ao_range_v : tuple of float
         The card's AO range, V (the guard's envelope must lie inside it).
     """
 
-    paced: bool
+    name: str
+    capabilities: Capabilities
+    clock: Clock
     ao_range_v: tuple[float, float]
+
+    def backlog(self) -> int:
+        """Samples acquired but not yet read (0 for a device that is not paced)."""
+
+    def sample_time_ns(self) -> int:
+        """When the sample ``read_v`` returned last was taken, on :attr:`clock`, ns."""
 
     def on_phase(self, phase: str) -> None:
         """The session enters ``ramp_in``, ``loop`` or ``ramp_out``."""

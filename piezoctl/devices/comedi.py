@@ -21,8 +21,10 @@ comedi device is opened (or its conversions asked for).
 Pacing: :meth:`ComediDevice.open` asks the AI subdevice for a timed
 acquisition (a comedi command, one scan per ΔT, never stopping); when the
 driver accepts it, ``read_v`` blocks on the card's FIFO and wakes once a
-sample (``paced = True``).  Otherwise reads are single instructions and the
-session paces itself on a monotonic clock.
+sample (``capabilities.paced``): a late loop finds the samples it missed in
+the buffer (:meth:`ComediDevice.backlog`, ``comedi_get_buffer_contents``),
+each timed ``t_start + i ΔT`` on the host's monotonic clock.  Otherwise
+reads are single instructions and the session paces itself on that clock.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ import select
 import struct
 import sys
 
-from piezoctl.devices.base import DeviceError, DeviceLimits, register
+from piezoctl.devices.base import Capabilities, DeviceError, DeviceLimits, register
+from piezoctl.devices.clock import MonotonicClock
 from piezoctl.units import UM_PER_V
 
 SYSTEM_DIST_PACKAGES = "/usr/lib/python3/dist-packages"
@@ -127,14 +130,16 @@ class ComediDevice:
         Device file, default ``/dev/comedi0``.
     """
 
-    paced = False
-
     def __init__(self, cfg, path: str = ""):
         self.cfg = cfg
         self.d = cfg.device
         self.path = path or "/dev/comedi0"
         self.dt_s = cfg.dt_s
-        self.identity = f"comedi:{self.path}"
+        self.name = self.identity = f"comedi:{self.path}"
+        self.clock = MonotonicClock()
+        self.paced = False
+        self._i = -1
+        self._t_start = self._t_read = 0
         self.ao_range_v = tuple(self.d.ao_range_v)
         self.limits = DeviceLimits(*self.d.envelope_v, *self.d.ai_range_v)
         self.c = None
@@ -216,6 +221,7 @@ class ComediDevice:
         except (AttributeError, TypeError):
             return False
         self._chans = chans  # keep the chanlist alive while the command runs
+        self._t_start, self._i = self.clock.now_ns(), -1
         self._fd = c.comedi_fileno(h)
         flags = self._check(c.comedi_get_subdevice_flags(h, d.ai_subdevice), "comedi_get_subdevice_flags")
         self._fmt = "<I" if flags & c.SDF_LSAMPL else "<H"
@@ -258,6 +264,25 @@ class ComediDevice:
     def _cal(self, raw_v: float) -> float:
         return (raw_v - self.d.sensor_offset_v) * self.scale
 
+    @property
+    def capabilities(self) -> Capabilities:
+        """Paced when the card accepted the timed acquisition (known after :meth:`open`)."""
+        return Capabilities(paced=self.paced, latency_samples=0, simulated=False)
+
+    def backlog(self) -> int:
+        """Samples in the acquisition buffer not read yet (0 without a timed acquisition)."""
+        if self._fd is None:
+            return 0
+        n = self._check(self.c.comedi_get_buffer_contents(self.handle, self.d.ai_subdevice),
+                        "comedi_get_buffer_contents")
+        return int(n) // self._size
+
+    def sample_time_ns(self) -> int:
+        """When the last sample read was taken: ``t_start + i ΔT`` (timed), else the read's time, ns."""
+        if self._fd is None:
+            return self._t_read
+        return self._t_start + self._i * int(round(self.dt_s * 1e9))
+
     def read_v(self) -> float:
         """The sensor now (timed: the next sample of the acquisition), model V."""
         if self._fd is not None:
@@ -271,7 +296,9 @@ class ComediDevice:
             if len(raw) != self._size:
                 raise DeviceError(f"comedi:{self.path}: AI read returned {len(raw)} bytes, not {self._size}")
             code = struct.unpack(self._fmt, raw)[0]
+            self._i += 1
         else:
+            self._t_read = self.clock.now_ns()
             d = self.d
             res = self.c.comedi_data_read(self.handle, d.ai_subdevice, d.ai_channel, d.ai_range, self.aref)
             ret, code = (res[0], res[1]) if isinstance(res, (list, tuple)) else (res, None)

@@ -1,15 +1,19 @@
-"""``sim``: the embedded virtual stage as a device, unpaced."""
+"""``sim``: the embedded virtual stage as a device, unpaced, on a virtual clock."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from piezoctl.devices.base import DeviceLimits, register
+from piezoctl.devices.base import Capabilities, DeviceError, DeviceLimits, register
+from piezoctl.devices.clock import VirtualClock
 from piezoctl.models.stage import StagePhysics, VirtualStage, build_stage_physics
 
 
 class SimDevice:
-    """The virtual stage behind the :class:`~piezoctl.devices.base.Device` interface.
+    """The virtual stage behind the :class:`~piezoctl.devices.base.SessionDevice` interface.
+
+    Each ``write_v`` advances the stage one sample; a session paces it on its
+    :class:`~piezoctl.devices.clock.VirtualClock`, so it runs as fast as it can.
 
     Parameters
     ----------
@@ -18,16 +22,25 @@ class SimDevice:
         Sensor-noise seed.
     """
 
+    name = "sim"
+    capabilities = Capabilities(paced=False, latency_samples=0, simulated=True)
+
     def __init__(self, physics: StagePhysics, seed: int = 0):
         self.stage = VirtualStage(physics, seed=seed)
         self.identity = "sim (piezoctl virtual stage)"
         self.dt_s = physics.dt_s
+        self.clock = VirtualClock()
         lo, hi = physics.amplifier_input_v
         self.limits = DeviceLimits(max(lo, physics.dac.lo_v), min(hi, physics.dac.hi_v),
                                    physics.adc.lo_v, physics.adc.hi_v)
+        self.ao_range_v = (physics.dac.lo_v, physics.dac.hi_v)
+        self._t_read = 0
 
     def open(self) -> None:
-        """Start from rest, demagnetised, at t = 0."""
+        """Compile the stage's kernels (on a throw-away copy), then start from rest at t = 0."""
+        warm = VirtualStage(self.stage.physics)
+        warm.read_v()
+        warm.write_v(0.0)
         self.stage.reset()
 
     def close(self) -> None:
@@ -35,11 +48,33 @@ class SimDevice:
 
     def read_v(self) -> float:
         """ADC reading now, sensor V."""
+        self._t_read = self.clock.now_ns()
         return self.stage.read_v()
 
     def write_v(self, u_v: float) -> float:
         """Apply ``u_v`` for one sample."""
         return self.stage.write_v(u_v)
+
+    def backlog(self) -> int:
+        """Always 0: the stage waits for the session."""
+        return 0
+
+    def sample_time_ns(self) -> int:
+        """When the last reading was taken, on :attr:`clock`, ns."""
+        return self._t_read
+
+    def on_phase(self, phase: str) -> None:
+        """Nothing to do per phase."""
+
+    def output_channel(self):
+        """None to give: the virtual stage lives (and dies) with the loop process.
+
+        Raises
+        ------
+        DeviceError
+            Always.
+        """
+        raise DeviceError("sim: the virtual stage lived in the loop process; no output left to drive")
 
     def run_open_loop(self, u_cmd_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Play a waveform through the fused kernel."""

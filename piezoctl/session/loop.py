@@ -1,9 +1,23 @@
 """The real-time loop of a ``track`` session, as run in the loop process.
 
-One cycle k: wait for tick k, read the sensor, step the controller, pass
-the output through the guard, write it, check the watchdogs, record the
-sample into the shared ring.  The first fault ends the loop; whatever the
-reason (fault, a signal, the end), the output then ramps to the safe
+One cycle: take the next sample (a paced device's FIFO delivers the samples
+of its timed acquisition in order; otherwise wait for tick k on the
+session's clock and read), step the controller, pass the output through the
+guard, write it — unless a newer sample is already waiting — check the
+watchdogs, and record the sample into the shared ring.
+
+Late cycles are handled as on a hardware-timed card: when the loop wakes
+late it processes every acquired sample in order with its true timestamp
+(so the controller's difference quotients, observer and learning memory see
+correctly spaced samples), writes only the newest output, and records per
+sample whether its output reached the DAC (``written``) and how late it was
+picked up (``lateness``).  :class:`LatePolicy` says how much of that a
+session tolerates.  On a device the session paces itself (no timed
+acquisition), a tick the loop slept through has no sample: it counts as a
+missed output, and the loop resumes at the current tick.
+
+The first fault ends the loop; whatever the reason (fault, a signal, a stop
+request from the supervisor, the end), the output then ramps to the safe
 voltage through the same guard.  Phases: ``ramp_in`` (safe voltage → the
 reference's start, then a settle hold), ``loop``, ``ramp_out``.
 """
@@ -12,20 +26,34 @@ from __future__ import annotations
 
 import math
 import signal
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from piezoctl.devices.base import DeviceError
 from piezoctl.devices.guard import OutputFault, OutputGuard
-from piezoctl.io.stream import H_BEAT, H_LAST_U, H_N, H_OVERRUNS, H_PHASE, H_WRITTEN, SharedRing
+from piezoctl.io.stream import H_N, H_WRITTEN, SharedRing
+from piezoctl.session.control import (
+    C_BEAT,
+    C_LAST_U,
+    C_MISSED,
+    C_OVERRUNS,
+    C_PHASE,
+    C_SAMPLES,
+    C_STOP,
+    PHASE_DONE,
+    PHASE_LOOP,
+    PHASE_RAMP_IN,
+    PHASE_RAMP_OUT,
+    ControlBlock,
+)
+from piezoctl.session.policy import LatePolicy
 from piezoctl.session.realtime import Pacer
 from piezoctl.units import UM_PER_V
 
-#: Ring columns, in order.
+#: Ring columns, in order.  ``written``: 1 when the sample's output reached the DAC.
 COLUMNS = ("t", "x_d", "x", "u", "u_out", "u_applied", "u1", "u2", "u3", "d_hat", "f_hat",
-           "t_wall", "lateness", "compute")
+           "t_wall", "lateness", "compute", "written")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
@@ -39,16 +67,17 @@ class LoopPlan:
         Reference samples (sensor V, V/s, V/s², rad).
     u_start_v : float
         Output at the reference's start, V.
-    settle_n, grace_n, fe_n, sat_n, stuck_n : int
-        Samples: settle hold, start-up grace, following-error, saturation and stuck windows.
+    settle_n, fe_n, sat_n, stuck_n : int
+        Samples: settle hold, following-error, saturation and stuck windows.
     fe_limit_v, stuck_du_v : float
         Following-error limit (sensor V) and stuck threshold (V).
     timeout_ns : int
-        Longest sensor read, ns.
-    overrun_budget : int
-        Overruns allowed after the grace.
+        Longest sensor read on a device the session paces itself, ns (a paced
+        device times its reads out itself).
+    policy : LatePolicy
+        What late cycles the session tolerates.
     pace : bool
-        Pace on the monotonic clock (devices that pace themselves ignore it).
+        Pace a device that does not pace itself (``sim`` runs unpaced on its virtual clock either way).
     """
 
     x_d: np.ndarray
@@ -57,15 +86,14 @@ class LoopPlan:
     phase: np.ndarray
     u_start_v: float
     settle_n: int
-    grace_n: int
     fe_n: int
     fe_limit_v: float
     sat_n: int
     stuck_n: int
     stuck_du_v: float
     timeout_ns: int
-    overrun_budget: int
-    pace: bool
+    policy: LatePolicy
+    pace: bool = True
 
 
 @dataclass
@@ -79,21 +107,33 @@ class LoopOutcome:
     samples : int
         Loop samples committed.
     overruns : int
+        Cycles that ended after the next sample was due.
+    missed : int
+        Samples whose output was not written (a newer sample was waiting, or a tick slept through).
     stop_signal : str
         Name of the signal that stopped it, or ``""``.
     ramp_failed : str
         Why the shutdown ramp failed (the safe value was then written directly), or ``""``.
+    unsafe : bool
+        The output could not be driven to the safe value at all.
     fault : bool
         Whether the end latches a fault.
+    notes : list of str
     """
 
     status: str = "completed"
     samples: int = 0
     overruns: int = 0
+    missed: int = 0
     stop_signal: str = ""
     ramp_failed: str = ""
+    unsafe: bool = False
     fault: bool = False
     notes: list = field(default_factory=list)
+
+    def abort(self, reason: str) -> None:
+        """End with ``aborted: reason`` and latch a fault."""
+        self.status, self.fault = f"aborted: {reason}", True
 
 
 class Stop:
@@ -112,199 +152,273 @@ class Stop:
             signal.signal(s, self)
 
 
-def _abort(out: LoopOutcome, reason: str) -> None:
-    out.status, out.fault = f"aborted: {reason}", True
+class SessionLoop:
+    """Ramp in, track, ramp out on ``dev``; every output through ``guard``.
 
-
-def run_loop(dev, ctrl, guard: OutputGuard, ring: SharedRing, plan: LoopPlan, dt_s: float,
-             stop: Stop) -> LoopOutcome:
-    """Ramp in, track, ramp out; every output through ``guard``.
-
-    Returns
-    -------
-    LoopOutcome
+    Parameters
+    ----------
+    dev : SessionDevice
+    ctrl : controller step object
+    guard : OutputGuard
+    ring : SharedRing
+        Receives the loop samples (:data:`COLUMNS`) and the ramp outputs.
+    ctl : ControlBlock
+    plan : LoopPlan
+    dt_s : float
+    stop : Stop
     """
-    out = LoopOutcome()
-    hdr, data = ring.header, ring.data
-    cap = ring.capacity
-    self_paced = plan.pace and not getattr(dev, "paced", False)
-    pacer = Pacer(dt_s, enabled=self_paced)
-    ramp_pacer = Pacer(dt_s, enabled=self_paced)  # ramp-in reads every sample, like the loop
-    on_phase = getattr(dev, "on_phase", lambda phase: None)
-    x_lo, x_hi = dev.limits.x_min_v, dev.limits.x_max_v
-    read, write, step, pc = dev.read_v, dev.write_v, ctrl.step, time.perf_counter_ns
 
-    def checked_read(where: str):
-        t = pc()
+    def __init__(self, dev, ctrl, guard: OutputGuard, ring: SharedRing, ctl: ControlBlock, plan: LoopPlan,
+                 dt_s: float, stop: Stop):
+        self.dev, self.ctrl, self.guard, self.ring, self.ctl = dev, ctrl, guard, ring, ctl
+        self.plan, self.dt_s, self.stop = plan, dt_s, stop
+        self.clock = dev.clock
+        self.paced = dev.capabilities.paced
+        self.dt_ns = int(round(dt_s * 1e9))
+        self.x_lo, self.x_hi = dev.limits.x_min_v, dev.limits.x_max_v
+        self.out = LoopOutcome()
+
+    def run(self) -> LoopOutcome:
+        """The whole session: ramp in, loop, ramp out (always)."""
+        out = self.out
+        if self._ramp_in() and not self._stopping():
+            self._set_phase(PHASE_LOOP, "loop")
+            self.ctrl.reset()
+            self._track()
+        if self.stop.signum and out.status == "completed":
+            out.status, out.stop_signal = "interrupted", signal.Signals(self.stop.signum).name
+        self._set_phase(PHASE_RAMP_OUT, "ramp_out")
+        ramp_out(self.dev, self.guard, self.ring, self.ctl, Pacer(self.dt_s, self.clock), out)
+        self.ctl.slots[C_PHASE] = PHASE_DONE
+        return out
+
+    # -- pieces -------------------------------------------------------------------------
+
+    def _set_phase(self, code: int, name: str) -> None:
+        self.ctl.slots[C_PHASE] = code
+        self.dev.on_phase(name)
+
+    def _stopping(self) -> bool:
+        if self.ctl.slots[C_STOP] and self.out.status == "completed":
+            self.out.abort("the trace writer failed; stopped so that nothing goes unrecorded")
+        return bool(self.stop.signum) or self.out.status != "completed"
+
+    def _read(self, where: str, pacer: Pacer | None, tick: int):
+        """The next sample, checked: ``(x, None)`` or ``(None, why)``."""
+        clock = self.clock
+        if pacer is not None:
+            pacer.wait(tick)
+        t = clock.now_ns()
         try:
-            x = read()
+            x = self.dev.read_v()
         except DeviceError as exc:
             return None, f"sensor read failed {where} ({exc})"
-        if pc() - t > plan.timeout_ns:
-            return None, f"sensor read took {(pc() - t) / 1e6:.3f} ms {where}, limit {plan.timeout_ns / 1e6:.3f} ms"
-        if not x_lo < x < x_hi:
+        if not self.paced and clock.now_ns() - t > self.plan.timeout_ns:
+            return None, (f"sensor read took {(clock.now_ns() - t) / 1e6:.3f} ms {where}, limit "
+                          f"{self.plan.timeout_ns / 1e6:.3f} ms (device.read_timeout_s)")
+        if not self.x_lo < x < self.x_hi:
             if x != x:
                 return None, f"sensor reading is NaN {where}"
             return None, (f"sensor at the ADC rail {where}: x = {x * UM_PER_V:.2f} µm, rails "
-                          f"{x_lo * UM_PER_V:.2f} µm and {x_hi * UM_PER_V:.2f} µm")
+                          f"{self.x_lo * UM_PER_V:.2f} µm and {self.x_hi * UM_PER_V:.2f} µm")
         return x, None
 
-    def put(v_req, where):
+    def _put(self, v_req: float, where: str, ramp: int) -> None:
+        """Guard and write one value; the guard keeps what was actually written."""
+        guard = self.guard
         prev = guard.last_v
         v = guard(v_req)
+        self._write(v, prev, where)
+        self.ring.add_ramp((self.clock.now_ns() - self._t0) * 1e-9, v, ramp)
+
+    def _write(self, v: float, prev: float, where: str) -> float:
         try:
-            write(v)
+            ua = self.dev.write_v(v)
         except DeviceError as exc:
-            guard.last_v = prev  # the output still holds the previous value
+            self.guard.last_v = prev  # the output still holds the previous value
             raise DeviceError(f"{exc} {where}") from None
-        hdr[H_LAST_U] = v
-        hdr[H_BEAT] += 1
+        self.ctl.slots[C_LAST_U] = v
+        self.ctl.slots[C_BEAT] += 1
+        return ua
 
-    # -- ramp in: start at the safe voltage, ramp to the reference's start, settle ---
-    hdr[H_PHASE] = 1
-    on_phase("ramp_in")
-    j = 0
-    t0 = ramp_pacer.start()
-    try:
-        put(guard.last_v, "at start")
-        ring.add_ramp(0.0, guard.last_v, 1)
-        plan_in = list(guard.ramp(plan.u_start_v)) + [plan.u_start_v] * plan.settle_n
-        for v in plan_in:
-            j += 1
-            ramp_pacer.wait(j)
-            if stop.signum:
-                break
-            x, why = checked_read("during the start-up ramp")
-            if why:
-                _abort(out, why)
-                break
-            put(v, "during the start-up ramp")
-            ring.add_ramp((pc() - t0) * 1e-9, guard.last_v, 1)
-    except (DeviceError, OutputFault) as exc:
-        _abort(out, str(exc))
-
-    # -- the loop -------------------------------------------------------------------
-    k = 0
-    if out.status == "completed" and not stop.signum:
-        hdr[H_PHASE] = 2
-        on_phase("loop")
-        ctrl.reset()
-        n = plan.x_d.size
-        xd, dxd, ddxd, ph = plan.x_d, plan.dx_d, plan.ddx_d, plan.phase
-        dt_ns = pacer.dt_ns
-        fe, sat, stuck, overruns, grace_over = 0, 0, 0, 0, 0
-        x_prev, u_ref, stuck_dev = math.nan, 0.0, 0.0
-        parts = ctrl.parts
-        fe_lim = plan.fe_limit_v
-        t0 = pacer.start()
+    def _ramp_in(self) -> bool:
+        """Safe voltage → the reference's start, then the settle hold; False if it aborted."""
+        self._set_phase(PHASE_RAMP_IN, "ramp_in")
+        out, guard, plan = self.out, self.guard, self.plan
+        pacer = None if self.paced else Pacer(self.dt_s, self.clock, enabled=plan.pace)
+        self._t0 = self.clock.now_ns() if pacer is None else pacer.start()
+        drained = 0
+        while self.paced and self.dev.backlog() > 1:  # samples taken before the session began
+            self.dev.read_v()
+            drained += 1
+        if drained:
+            out.notes.append(f"{drained} samples acquired before the start-up ramp were discarded")
+        ramp, hold, j = guard.ramp(plan.u_start_v), plan.settle_n, 0
         try:
-            while k < n:
-                ts = pacer.wait(k)
-                x, why = checked_read(f"at sample {k}")
+            self._put(guard.last_v, "at start", 1)
+            while not self._stopping():
+                j += 1
+                x, why = self._read("during the start-up ramp", pacer, j)
                 if why:
-                    _abort(out, why)
+                    out.abort(why)
                     break
-                xdk = xd[k]
-                u = step(x, xdk, dxd[k], ddxd[k], ph[k])
+                if self.paced and self.dev.backlog():
+                    continue  # a newer sample waits: only the newest cycle writes
+                prev = guard.last_v
+                v = next(ramp, None)
+                if v is None:
+                    if hold == 0:
+                        break
+                    hold, v = hold - 1, guard(plan.u_start_v)
+                self._write(v, prev, "during the start-up ramp")
+                self.ring.add_ramp((self.clock.now_ns() - self._t0) * 1e-9, v, 1)
+        except (DeviceError, OutputFault) as exc:
+            out.abort(str(exc))
+        return out.status == "completed"
+
+    def _track(self) -> None:
+        """The loop proper; see the module docstring."""
+        out, plan, dev, guard, ctl = self.out, self.plan, self.dev, self.guard, self.ctl
+        hdr, data, cap, slots = self.ring.header, self.ring.data, self.ring.capacity, ctl.slots
+        xd, dxd, ddxd, ph, n = plan.x_d, plan.dx_d, plan.ddx_d, plan.phase, plan.x_d.size
+        step, parts, clock, dt_ns, dt_s = self.ctrl.step, self.ctrl.parts, self.clock, self.dt_ns, self.dt_s
+        paced, backlog, sample_time = self.paced, dev.backlog, dev.sample_time_ns
+        pacer = None if paced else Pacer(dt_s, clock, enabled=plan.pace)
+        watch = _Watchdogs(plan)
+        late = plan.policy.tracker(n)
+        ua, k, tick = math.nan, 0, 0
+        t0 = clock.now_ns() if pacer is None else pacer.start()
+        try:
+            while tick < n:
+                x, why = self._read(f"at sample {tick}", pacer, tick)
+                if why:
+                    out.abort(why)
+                    break
+                t_pick = clock.now_ns()
+                if paced:
+                    t_s = sample_time()
+                    if k == 0:
+                        t0 = t_s
+                else:
+                    t_s = pacer.due(tick) if pacer.enabled else t_pick
+                u = step(x, xd[tick], dxd[tick], ddxd[tick], ph[tick])
                 prev = guard.last_v
                 try:
                     v = guard(u)
                 except OutputFault as exc:
-                    _abort(out, f"{exc} at sample {k}")
+                    out.abort(f"{exc} at sample {tick}")
                     break
-                try:
-                    ua = write(v)
-                except DeviceError as exc:
-                    guard.last_v = prev
-                    _abort(out, f"AO write failed at sample {k} ({exc})")
-                    break
-                hdr[H_LAST_U] = v
-                # watchdogs
-                fe = fe + 1 if abs(x - xdk) > fe_lim else 0
-                sat = sat + 1 if guard.clamped else 0
-                if x == x_prev:
-                    stuck += 1
-                    d = abs(v - u_ref)
-                    stuck_dev = d if d > stuck_dev else stuck_dev
+                written = not (paced and backlog())
+                if written:
+                    try:
+                        ua = self._write(v, prev, f"at sample {tick}")
+                    except DeviceError as exc:
+                        out.abort(f"AO write failed ({exc})")
+                        break
                 else:
-                    stuck, u_ref, stuck_dev = 0, v, 0.0
-                x_prev = x
+                    guard.last_v, v = prev, prev  # the DAC keeps the last value written
+                te = clock.now_ns()
                 row = data[k % cap]
-                row[0], row[1], row[2], row[3], row[4], row[5] = k * dt_s, xdk, x, u, v, ua
+                row[0], row[1], row[2], row[3], row[4], row[5] = tick * dt_s, xd[tick], x, u, v, ua
                 row[6:11] = parts[:5]
-                te = pc()
-                due = t0 + k * dt_ns if pacer.enabled else ts  # unpaced: no schedule, no lateness
-                row[11], row[12], row[13] = (ts - t0) * 1e-9, (ts - due) * 1e-9, (te - ts) * 1e-9
+                row[11], row[12], row[13], row[14] = (t_pick - t0) * 1e-9, (t_pick - t_s) * 1e-9, \
+                    (te - t_pick) * 1e-9, 1.0 if written else 0.0
                 k += 1
-                hdr[H_N] = k
-                hdr[H_BEAT] = k
-                if fe > plan.fe_n:
-                    _abort(out, f"following error |x - x_d| = {abs(x - xdk) * UM_PER_V:.3f} µm above "
-                           f"{fe_lim * UM_PER_V:.3f} µm for {fe} samples at sample {k - 1}")
+                hdr[H_N] = slots[C_SAMPLES] = k
+                slots[C_BEAT] += 1
+                why = watch.check(x, xd[tick], v, guard.clamped, tick) or \
+                    late.sample(k, t_pick - t_s, written, te - t_s > dt_ns, tick)
+                if why:
+                    out.abort(why)
                     break
-                if sat > plan.sat_n:
-                    _abort(out, f"u held at the envelope limit {v:.3f} V for {sat} samples at sample {k - 1}")
-                    break
-                if stuck >= plan.stuck_n and stuck_dev > plan.stuck_du_v:
-                    _abort(out, f"sensor stuck at {x * UM_PER_V:.4f} µm for {stuck} samples while u moved "
-                           f"{stuck_dev:.3f} V (limit {plan.stuck_du_v:.3f} V) at sample {k - 1}")
-                    break
-                if pacer.enabled and te > due + dt_ns:
-                    overruns += 1
-                    hdr[H_OVERRUNS] = overruns
-                    if k > plan.grace_n:
-                        grace_over += 1
-                        if grace_over > plan.overrun_budget:
-                            _abort(out, f"overrun budget exceeded: {grace_over} overruns after the start-up "
-                                   f"grace > {plan.overrun_budget} allowed (cycle {k - 1} ended "
-                                   f"{(te - due) / 1e3:.1f} µs after its tick, period {dt_ns / 1e3:.1f} µs)")
-                            break
+                slots[C_MISSED], slots[C_OVERRUNS] = late.missed, late.overruns
+                tick += 1
+                if not paced and pacer.enabled and clock.now_ns() >= pacer.due(tick + 1):
+                    skipped = (clock.now_ns() - pacer.due(tick)) // dt_ns  # ticks slept through
+                    why = late.skipped(k, int(skipped), tick)
+                    tick += int(skipped)
+                    if why:
+                        out.abort(why)
+                        break
                 if k - hdr[H_WRITTEN] >= cap - 1:
-                    _abort(out, f"trace writer fell behind by {k - int(hdr[H_WRITTEN])} samples")
+                    out.abort(f"trace writer fell behind by {k - int(hdr[H_WRITTEN])} samples")
                     break
-                if stop.signum:
+                if self.stop.signum or (slots[C_STOP] and self._stopping()):
                     break
         except DeviceError as exc:  # pragma: no cover - read/write errors are caught above
-            _abort(out, str(exc))
-        out.overruns = overruns
-    out.samples = k
-    if stop.signum and out.status == "completed":
-        out.status, out.stop_signal = "interrupted", signal.Signals(stop.signum).name
-
-    # -- ramp out, whatever happened ---------------------------------------------------
-    hdr[H_PHASE] = 3
-    on_phase("ramp_out")
-    ramp_out(dev, guard, ring, Pacer(dt_s, enabled=plan.pace), out)  # no reads: the clock paces
-    hdr[H_PHASE] = 4
-    return out
+            out.abort(str(exc))
+        out.samples, out.overruns, out.missed = k, late.overruns, late.missed
+        slots[C_MISSED], slots[C_OVERRUNS] = late.missed, late.overruns
 
 
-def ramp_out(dev, guard: OutputGuard, ring: SharedRing, pacer: Pacer, out: LoopOutcome) -> None:
-    """Ramp to the safe voltage through the guard; on a failed write, write the safe value directly."""
+class _Watchdogs:
+    """Following error, saturation and stuck sensor, sample by sample."""
+
+    def __init__(self, plan: LoopPlan):
+        self.plan = plan
+        self.fe = self.sat = self.stuck = 0
+        self.x_prev, self.u_ref, self.stuck_dev = math.nan, 0.0, 0.0
+
+    def check(self, x: float, xd: float, v: float, clamped: bool, k: int) -> str | None:
+        """The first watchdog that trips at sample ``k``, or None."""
+        p = self.plan
+        self.fe = self.fe + 1 if abs(x - xd) > p.fe_limit_v else 0
+        self.sat = self.sat + 1 if clamped else 0
+        if x == self.x_prev:
+            self.stuck += 1
+            self.stuck_dev = max(self.stuck_dev, abs(v - self.u_ref))
+        else:
+            self.stuck, self.u_ref, self.stuck_dev = 0, v, 0.0
+        self.x_prev = x
+        if self.fe > p.fe_n:
+            return (f"following error |x - x_d| = {abs(x - xd) * UM_PER_V:.3f} µm above "
+                    f"{p.fe_limit_v * UM_PER_V:.3f} µm for {self.fe} samples at sample {k}")
+        if self.sat > p.sat_n:
+            return f"u held at the envelope limit {v:.3f} V for {self.sat} samples at sample {k}"
+        if self.stuck >= p.stuck_n and self.stuck_dev > p.stuck_du_v:
+            return (f"sensor stuck at {x * UM_PER_V:.4f} µm for {self.stuck} samples while u moved "
+                    f"{self.stuck_dev:.3f} V (limit {p.stuck_du_v:.3f} V) at sample {k}")
+        return None
+
+
+def ramp_out(dev, guard: OutputGuard, ring: SharedRing, ctl: ControlBlock, pacer: Pacer, out: LoopOutcome) -> None:
+    """Ramp to the safe voltage through the guard, paced by the clock (no reads);
+    on a failed write, write the safe value directly."""
     t0 = pacer.start()
-    for i, v in enumerate(guard.ramp(guard.safe), start=1):
-        pacer.wait(i)
+    ramp, i = guard.ramp(guard.safe), 0
+    while True:
         prev = guard.last_v
+        v = next(ramp, None)
+        if v is None:
+            break
+        i += 1
+        pacer.wait(i)
         try:
             dev.write_v(v)
         except DeviceError as exc:
             guard.last_v = prev
             out.ramp_failed = f"shutdown ramp failed at {prev:.3f} V ({exc})"
             break
-        ring.header[H_LAST_U] = v
-        ring.add_ramp((time.perf_counter_ns() - t0) * 1e-9, v, 3)
+        ctl.slots[C_LAST_U] = v
+        ctl.slots[C_BEAT] += 1
+        ring.add_ramp((pacer.clock.now_ns() - t0) * 1e-9, v, 3)
     if out.ramp_failed:
-        out.fault = True
-        for _ in range(3):
-            try:
-                dev.write_v(guard.safe)
-            except DeviceError as exc:
-                out.notes.append(f"direct safe write failed ({exc})")
-                continue
-            guard.last_v = guard.safe
-            ring.header[H_LAST_U] = guard.safe
-            ring.add_ramp((time.perf_counter_ns() - t0) * 1e-9, guard.safe, 3)
-            out.notes.append(f"safe value {guard.safe:.3f} V written directly")
-            break
-        else:
-            out.notes.append("COULD NOT DRIVE THE OUTPUT SAFE")
+        _force_safe(dev, guard, ring, ctl, (pacer.clock.now_ns() - t0) * 1e-9, out)
+
+
+def _force_safe(dev, guard: OutputGuard, ring: SharedRing, ctl: ControlBlock, t_s: float, out: LoopOutcome) -> None:
+    """After a failed ramp: write the safe value directly (three tries) and say what happened."""
+    out.fault = True
+    for _ in range(3):
+        try:
+            dev.write_v(guard.safe)
+        except DeviceError as exc:
+            out.notes.append(f"direct safe write failed ({exc})")
+            continue
+        guard.last_v = guard.safe
+        ctl.slots[C_LAST_U] = guard.safe
+        ring.add_ramp(t_s, guard.safe, 3)
+        out.notes.append(f"safe value {guard.safe:.3f} V written directly")
+        return
+    out.unsafe = True
+    out.notes.append(f"COULD NOT DRIVE THE OUTPUT SAFE: it holds {guard.last_v:.3f} V")

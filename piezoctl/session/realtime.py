@@ -7,10 +7,14 @@
 * ``mlockall(MCL_CURRENT | MCL_FUTURE)`` (no page faults in the loop),
 * a collected, frozen and disabled garbage collector,
 
-and reports which were granted.  :class:`Pacer` waits for tick k of a fixed
-schedule ``t0 + k ΔT`` on the monotonic clock: it sleeps while the tick is
-far (so that a SCHED_FIFO loop leaves the CPU to the kernel's RT throttling
-budget) and busy-waits the last stretch.
+and reports which were granted, and the kernel's RT throttling budget
+(:func:`rt_throttle`).  The budget is respected, never changed: piezoctl does
+not write ``sched_rt_runtime_us``.  Instead no SCHED_FIFO loop spins a whole
+period: :class:`Pacer` (and a paced device's blocking read) waits on the
+session's clock, sleeping while the tick is far and busy-waiting only the
+last :data:`piezoctl.devices.clock.SPIN_NS`, so that at ΔT = 100 µs the loop
+uses about half a CPU, well inside the 95 % the default budget allows (a loop
+that hits the throttle is stopped for 50 ms once a second).
 """
 
 from __future__ import annotations
@@ -19,12 +23,35 @@ import ctypes
 import ctypes.util
 import gc
 import os
-import time
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from piezoctl.devices.clock import SPIN_NS, Clock, MonotonicClock
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
-#: Busy-wait this long before a tick; sleep before that, ns.
-SPIN_NS = 60_000
+_RT_RUNTIME, _RT_PERIOD = Path("/proc/sys/kernel/sched_rt_runtime_us"), Path("/proc/sys/kernel/sched_rt_period_us")
+
+
+def rt_throttle() -> tuple[int, int] | None:
+    """The kernel's RT throttling budget ``(sched_rt_runtime_us, sched_rt_period_us)``; None if unknown.
+
+    A runtime of −1 means no throttling.
+    """
+    try:
+        return int(_RT_RUNTIME.read_text()), int(_RT_PERIOD.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def throttle_line() -> str:
+    """The RT throttle, for the user."""
+    t = rt_throttle()
+    if t is None:
+        return "RT throttle unknown"
+    if t[0] < 0:
+        return "RT throttle off (sched_rt_runtime_us = -1)"
+    return (f"RT throttle {t[0]}/{t[1]} µs respected (the loop busy-waits at most {SPIN_NS / 1e3:.0f} µs "
+            "a tick and sleeps before that)")
 
 
 @dataclass
@@ -101,45 +128,41 @@ def acquire_realtime(enabled: bool, priority: int = 80, cpu: int = -1) -> Realti
     gc.freeze()
     gc.disable()
     rep.granted.append("gc frozen+disabled")
+    if enabled:
+        rep.granted.append(throttle_line())
     return rep
 
 
-def release_gc() -> None:
-    """Re-enable the garbage collector after the loop."""
-    gc.unfreeze()
-    gc.enable()
-
-
 class Pacer:
-    """Wait for the ticks ``t0 + k ΔT`` of a fixed schedule (monotonic clock, ns).
+    """Wait for the ticks ``t0 + k ΔT`` of a fixed schedule on a clock (ns).
 
     Parameters
     ----------
     dt_s : float
         Tick period, s.
+    clock : Clock, optional
+        Default the monotonic clock.
     enabled : bool
-        False: :meth:`wait` returns at once (unpaced, or paced by the device).
+        False: :meth:`wait` returns at once (a device that paces itself).
     """
 
-    def __init__(self, dt_s: float, enabled: bool = True):
+    def __init__(self, dt_s: float, clock: Clock | None = None, enabled: bool = True):
         self.dt_ns = int(round(dt_s * 1e9))
+        self.clock = clock if clock is not None else MonotonicClock()
         self.enabled = enabled
-        self.t0_ns = time.perf_counter_ns()
+        self.t0_ns = self.clock.now_ns()
 
     def start(self, t0_ns: int | None = None) -> int:
         """Set tick 0 to now (or ``t0_ns``); return it."""
-        self.t0_ns = time.perf_counter_ns() if t0_ns is None else t0_ns
+        self.t0_ns = self.clock.now_ns() if t0_ns is None else t0_ns
         return self.t0_ns
+
+    def due(self, k: int) -> int:
+        """When tick ``k`` is due, ns."""
+        return self.t0_ns + k * self.dt_ns
 
     def wait(self, k: int) -> int:
         """Return once tick ``k`` is due; the time it returns, ns."""
-        now = time.perf_counter_ns()
         if not self.enabled:
-            return now
-        due = self.t0_ns + k * self.dt_ns
-        if due - now > SPIN_NS + 20_000:
-            time.sleep((due - now - SPIN_NS) * 1e-9)
-            now = time.perf_counter_ns()
-        while now < due:
-            now = time.perf_counter_ns()
-        return now
+            return self.clock.now_ns()
+        return self.clock.sleep_until(self.t0_ns + k * self.dt_ns)

@@ -4,23 +4,29 @@ A session has two processes:
 
 * the **loop process** (forked) owns the device: it gets SCHED_FIFO, a CPU,
   mlockall and a frozen GC where permitted, and runs
-  :func:`piezoctl.session.loop.run_loop`; SIGINT, SIGTERM and SIGHUP
-  stop it, after which it ramps the output to the safe voltage;
+  :class:`piezoctl.session.loop.SessionLoop` on the device's clock; SIGINT,
+  SIGTERM and SIGHUP stop it, after which it ramps the output to the safe
+  voltage;
 * the **supervisor** (the calling process) streams the trace to HDF5 from a
-  writer thread, forwards stop signals to the loop process and, if that
+  writer thread, shows the live view, forwards stop signals to the loop
+  process, stops the loop (safely) if the writer dies, and, if the loop
   process dies (``kill -9``) or hangs, drives the output safe itself through
   an output-only handle on the device (:meth:`output_channel`).
 
+Nothing is armed before its code is compiled: the controller and the
+device's kernels are warmed before the fork, and the supervisor's watchdog
+waits for the loop's first heartbeat with a start-up allowance.
+
 Before anything is opened :func:`preflight` refuses an unstable gain set
-(:func:`piezoctl.experiment.check.check_gain_set`), a latched fault, output
-limits out of order or outside the amplifier's and the card's ranges, a safe
-voltage outside the envelope, and a reference outside the stage's travel
-(plus ``device.travel_margin_um``).  A fault latches in a file
-(:func:`latch_path`) until :func:`reset_fault`.
+(:func:`piezoctl.experiment.check.check_gain_set`), a fault latched for this
+device (:mod:`piezoctl.session.latch`), output limits out of order or outside
+the amplifier's and the card's ranges, a safe voltage outside the envelope,
+and a reference outside the stage's travel (plus ``device.travel_margin_um``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import json
 import math
@@ -28,27 +34,40 @@ import os
 import signal
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from piezoctl.config import gain_set
 from piezoctl.config.schema import Config
 from piezoctl.controllers.composite import make_controller
 from piezoctl.devices.base import DeviceError, open_device
+from piezoctl.devices.clock import MonotonicClock, VirtualClock
 from piezoctl.devices.guard import GuardLimits, OutputGuard, check_limits
-from piezoctl.errors import ConfigError, LimitError
+from piezoctl.errors import ConfigError, DataError, LimitError
 from piezoctl.experiment.check import check_gain_set
-from piezoctl.io.stream import H_BEAT, H_LAST_U, H_RAMP_N, SharedRing, StreamWriter, TraceStream, mark_status
+from piezoctl.io.stream import H_RAMP_N, SharedRing, StreamWriter, TraceStream, mark_status
 from piezoctl.reference import PeriodicReference
-from piezoctl.session.loop import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, Stop, ramp_out, run_loop
+from piezoctl.session.control import C_LAST_U, C_STOP, STOP_WRITER_FAILED, ControlBlock
+from piezoctl.session.latch import describe, latch_path, read_latch, write_latch
+from piezoctl.session.loop import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, SessionLoop, Stop, ramp_out
+from piezoctl.session.policy import LatePolicy
 from piezoctl.session.realtime import Pacer, acquire_realtime, loop_cpu
 from piezoctl.sim.tracking import TRACE_UNITS, TrackingMetrics
 from piezoctl.units import UM_PER_V, um_to_v
 
-UNITS = {**TRACE_UNITS, "u_out": "V", "t_wall": "s", "lateness": "s", "compute": "s"}
-#: Seconds without a loop heartbeat before the supervisor kills the loop process.
+UNITS = {**TRACE_UNITS, "u_out": "V", "t_wall": "s", "lateness": "s", "compute": "s", "written": "1"}
+LONG_NAMES = {"u_out": "value on the DAC after this sample (the guard's output, or the held value)",
+              "t_wall": "when the loop picked the sample up, on the session's clock",
+              "lateness": "how long the sample waited before the loop picked it up",
+              "compute": "from picking the sample up to the end of its cycle",
+              "written": "1: this sample's output reached the DAC; 0: missed (a newer sample was waiting)"}
+#: Seconds without a loop heartbeat before the supervisor kills the loop process (hardware clock).
 WATCHDOG_S = 2.0
+#: The same for a loop on a virtual clock, which only a hang can stop (it never waits).
+WATCHDOG_VIRTUAL_S = 30.0
+#: Extra allowance before the first heartbeat (real-time set-up, page locking), s.
+STARTUP_S = 10.0
 
 
 @dataclass
@@ -60,10 +79,10 @@ class SessionResult:
     status : str
         ``completed``, ``aborted: <reason>`` or ``interrupted``.
     exit_code : int
-        0 completed, 1 aborted, 3 the shutdown ramp failed, 4 the output could
-        not be driven safe, 128 + signal when interrupted.
+        0 completed, 1 aborted, 3 the shutdown ramp failed (safe value written
+        directly), 4 the output could not be driven safe, 128 + signal when interrupted.
     out_dir : Path
-    samples, overruns : int
+    samples, overruns, missed : int
     timing_us : dict
         ``lateness_p50``, ``lateness_p99``, ``lateness_max``, ``compute_p50``, ``compute_p99``, ``compute_max``.
     realtime : str
@@ -72,6 +91,8 @@ class SessionResult:
     notes : list of str
     pid : int
         The loop process.
+    policy : str
+        The late-cycle policy, one line.
     """
 
     status: str
@@ -79,72 +100,56 @@ class SessionResult:
     out_dir: Path
     samples: int = 0
     overruns: int = 0
+    missed: int = 0
     timing_us: dict = field(default_factory=dict)
     realtime: str = ""
     metrics: TrackingMetrics | None = None
     notes: list = field(default_factory=list)
     pid: int = 0
+    policy: str = ""
 
 
-def latch_path(cfg: Config) -> Path:
-    """The fault-latch file: ``device.fault_latch``, ``$PIEZOCTL_STATE_DIR/fault.latch`` or
-    ``~/.local/state/piezoctl/fault.latch``."""
-    if cfg.device.fault_latch:
-        return Path(cfg.device.fault_latch).expanduser()
-    base = os.environ.get("PIEZOCTL_STATE_DIR") or str(Path.home() / ".local" / "state" / "piezoctl")
-    return Path(base) / "fault.latch"
+@dataclass
+class _Session:
+    """What a session is built from, before the fork."""
+
+    cfg: Config
+    dev: object
+    limits: GuardLimits
+    ref: PeriodicReference
+    u_start: float
+    ctrl: object
+    plan: LoopPlan
+    controller: str
+    omega_rad_s: float
+    feedforward: str
+    out_dir: Path = Path()
 
 
-def read_latch(cfg: Config) -> dict | None:
-    """The latched fault, or None."""
-    p = latch_path(cfg)
-    if not p.exists():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return {"reason": "unreadable latch file", "time_utc": "?", "run": "?"}
-
-
-def write_latch(cfg: Config, reason: str, run: Path) -> None:
-    """Latch a fault (best effort: a latch that cannot be written is reported, not raised)."""
-    p = latch_path(cfg)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps({"reason": reason, "run": str(run),
-                             "time_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}))
-
-
-def reset_fault(cfg: Config) -> dict | None:
-    """Clear the latched fault; return what was latched (None if nothing)."""
-    fault = read_latch(cfg)
-    latch_path(cfg).unlink(missing_ok=True)
-    return fault
-
-
-def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: float,
+def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: float, dev=None,
               ao_range_v=None) -> tuple[GuardLimits, PeriodicReference, float]:
     """Every check that needs no hardware; returns the guard limits, the reference and u at its start.
 
     Raises
     ------
     ConfigError, LimitError
-        One line naming the value, the limit and the unit.
+        One line naming the value, the limit and the unit (or the latch that refused it).
     """
     gc = check_gain_set(cfg, controller)
     if not gc.ok:
         raise LimitError(f"gain set {controller} is unstable at ΔT = {cfg.dt_s:g} s: spectral radius "
                          f"{gc.spectral_radius:.3f} (nominal model), {gc.spectral_radius_true_plant:.3f} "
                          "(stage's plant), limit < 1; refused before touching the device (see `piezoctl check`)")
-    fault = read_latch(cfg)
+    name = getattr(dev, "name", None) or "sim"
+    fault = read_latch(cfg, name)
     if fault is not None:
-        raise LimitError(f"a fault is latched since {fault.get('time_utc')}: {fault.get('reason')} "
-                         f"(run {fault.get('run')}); inspect it, then `piezoctl reset` or "
-                         f"`piezoctl track --reset-fault` (latch {latch_path(cfg)})")
+        raise LimitError(f"a fault is latched for {describe(name, fault)}; inspect it, then `piezoctl reset "
+                         f"--device {name}` or `piezoctl track --reset-fault` (latch file {latch_path(cfg)})")
     if not 0 < duration_s <= 600:
         raise ConfigError(f"duration = {duration_s:g} s outside 0 s < duration <= 600 s")
     d = cfg.device
     limits = check_limits(d.envelope_v, d.safe_v, d.slew_v_per_s, d.ramp_v_per_s, cfg.dt_s,
-                          d.amplifier_input_v, ao_range_v or d.ao_range_v)
+                          d.amplifier_input_v, ao_range_v or getattr(dev, "ao_range_v", None) or d.ao_range_v)
     ref = PeriodicReference.from_config(cfg.reference, omega_rad_s)
     ref.check_travel(cfg.stage.travel_um, d.travel_margin_um)
     x0 = float(ref.sample(1, cfg.dt_s).x_d[0])
@@ -155,6 +160,26 @@ def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: floa
     return limits, ref, u_start
 
 
+def _prepare(cfg: Config, controller: str, omega_rad_s: float, duration_s: float, dev, hysteresis,
+             ctrl, feedforward: str) -> _Session:
+    """Preflight, the controller (warmed: compiled before anything is armed) and the loop's plan."""
+    limits, ref, u_start = preflight(cfg, controller, omega_rad_s, duration_s, dev)
+    d, dt = cfg.device, cfg.dt_s
+    if ctrl is None:  # the same gain-set resolver as simulate; the envelope is the PID's anti-windup limit
+        ctrl = make_controller(gain_set(cfg, controller), cfg.model, dt, ref.period_s, hysteresis,
+                               (limits.lo_v, limits.hi_v))
+    ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0)  # compile before the loop
+    ctrl.reset()
+    n = int(round(duration_s / dt))
+    rs = ref.sample(n, dt)
+    policy = LatePolicy.resolve(d, dev.capabilities.simulated, dt)
+    plan = LoopPlan(rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, u_start, settle_n=int(round(d.settle_s / dt)),
+                    fe_n=int(round(d.following_error_s / dt)), fe_limit_v=um_to_v(d.following_error_um),
+                    sat_n=int(round(d.saturation_s / dt)), stuck_n=d.stuck_samples, stuck_du_v=d.stuck_du_v,
+                    timeout_ns=int(d.read_timeout_s * 1e9), policy=policy, pace=d.pace)
+    return _Session(cfg, dev, limits, ref, u_start, ctrl, plan, controller, float(omega_rad_s), feedforward)
+
+
 def _new_folder(out_dir: Path) -> Path:
     out_dir = Path(out_dir)
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
@@ -163,70 +188,259 @@ def _new_folder(out_dir: Path) -> Path:
     return out_dir
 
 
+class _Recorder:
+    """The trace file, the shared ring, the control block and the writer thread of one session."""
+
+    def __init__(self, s: _Session, config_yaml: str):
+        cfg, dev, limits, d = s.cfg, s.dev, s.limits, s.cfg.device
+        self.names = ["t", "x_d", "x", "e", "u", "u_out", "u_applied", *s.ctrl.part_names,
+                      "t_wall", "lateness", "compute", "written"]
+        p = s.plan.policy
+        caps = dev.capabilities
+        attrs = {"controller": s.controller, "omega_rad_s": s.omega_rad_s, "duration_s": s.plan.x_d.size * cfg.dt_s,
+                 "dt_s": cfg.dt_s, "period_s": s.ref.period_s, "device": dev.identity, "device_name": dev.name,
+                 "device_simulated": caps.simulated, "device_paced": caps.paced,
+                 "device_latency_samples": caps.latency_samples, "clock": repr(dev.clock),
+                 "feedforward": s.feedforward, "envelope_v": [limits.lo_v, limits.hi_v], "safe_v": limits.safe_v,
+                 "slew_v_per_s": d.slew_v_per_s, "ramp_v_per_s": d.ramp_v_per_s, "u_start_v": s.u_start,
+                 "max_stall_ms": p.max_stall_ms, "max_consecutive_missed": p.max_consecutive_missed,
+                 "max_missed_fraction": p.max_missed_fraction, "late_policy": p.describe()}
+        self.stream = TraceStream(s.out_dir / "traces.h5", f"{s.controller}_w{s.omega_rad_s:g}",
+                                  [(k, UNITS[k]) for k in self.names], attrs, config_yaml)
+        for k, text in LONG_NAMES.items():
+            self.stream.ds[k].attrs["long_name"] = text
+        self.ring = SharedRing(len(COLUMNS))
+        self.ctl = ControlBlock()
+        self.ctl.reset()
+        self.col = {k: i for i, k in enumerate(COLUMNS)}
+        self.writer = StreamWriter(self.ring, self.stream, self.convert)
+
+    def convert(self, rows: np.ndarray) -> dict:
+        """Ring rows → trace columns (positions in µm)."""
+        b = {k: rows[:, self.col[k]] for k in self.names if k in self.col}
+        b["x_d"], b["x"] = b["x_d"] * UM_PER_V, b["x"] * UM_PER_V
+        b["e"] = b["x"] - b["x_d"]
+        return b
+
+
 def _set_pdeathsig() -> None:
     """Have the kernel send SIGTERM to this (loop) process when the supervisor dies."""
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
 
 
-def _child(dev, ctrl, guard, ring, plan, cfg, w_fd, run_dir) -> int:
+def _child(s: _Session, rec: _Recorder, w_fd: int) -> int:
     """Body of the loop process; returns its exit status."""
     stop = Stop()
     stop.install()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     _set_pdeathsig()
-    d = cfg.device
+    d, dev = s.cfg.device, s.dev
     rt = acquire_realtime(d.realtime, d.rt_priority, d.cpu)
+    guard = OutputGuard(s.limits)
     try:
-        out = run_loop(dev, ctrl, guard, ring, plan, cfg.dt_s, stop)
+        out = SessionLoop(dev, s.ctrl, guard, rec.ring, rec.ctl, s.plan, s.cfg.dt_s, stop).run()
     except BaseException as exc:  # a bug: still leave the output safe
-        out = LoopOutcome(status=f"aborted: internal error in the loop ({type(exc).__name__}: {exc})", fault=True)
-        ramp_out(dev, guard, ring, Pacer(cfg.dt_s, plan.pace), out)
+        out = LoopOutcome()
+        out.abort(f"internal error in the loop ({type(exc).__name__}: {exc})")
+        ramp_out(dev, guard, rec.ring, rec.ctl, Pacer(s.cfg.dt_s, dev.clock), out)
     if out.fault:
         try:
-            write_latch(cfg, out.status + (f"; {out.ramp_failed}" if out.ramp_failed else ""), run_dir)
-        except OSError as exc:
+            write_latch(s.cfg, dev.name, out.status + (f"; {out.ramp_failed}" if out.ramp_failed else ""), s.out_dir)
+        except (OSError, ConfigError) as exc:
             out.notes.append(f"could not latch the fault ({exc})")
-    msg = json.dumps({"status": out.status, "samples": out.samples, "overruns": out.overruns,
-                      "stop_signal": out.stop_signal, "ramp_failed": out.ramp_failed, "notes": out.notes,
-                      "realtime": rt.line()}).encode()
+    msg = json.dumps({"status": out.status, "samples": out.samples, "overruns": out.overruns, "missed": out.missed,
+                      "stop_signal": out.stop_signal, "ramp_failed": out.ramp_failed, "unsafe": out.unsafe,
+                      "notes": out.notes, "realtime": rt.line()}).encode()
     os.write(w_fd, msg)
     os.close(w_fd)
-    try:
+    with contextlib.suppress(DeviceError):
         dev.close()
-    except DeviceError:
-        pass
     return 0
 
 
-def _supervise_safe(dev, limits: GuardLimits, ring: SharedRing, dt_s: float) -> str:
-    """Drive the output safe from another process after the loop process died."""
-    last = float(ring.header[H_LAST_U])
+def _fork_loop(s: _Session, rec: _Recorder) -> tuple[int, int]:
+    """Start the loop process; return its pid and the read end of its report pipe."""
+    r_fd, w_fd = os.pipe()
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    pid = os.fork()
+    if pid == 0:  # the loop process
+        code = 1
+        try:
+            os.close(r_fd)
+            code = _child(s, rec, w_fd)
+        finally:
+            os._exit(code)
+    os.close(w_fd)
+    return pid, r_fd
+
+
+def _supervise_safe(s: _Session, ctl: ControlBlock, ring: SharedRing) -> tuple[str, str, bool]:
+    """Drive the output safe from this process after the loop process died.
+
+    Returns what happened, why the ramp failed (``""`` if it did not) and whether the output is unsafe.
+    """
+    limits, dev = s.limits, s.dev
+    last = float(ctl.slots[C_LAST_U])
     guard = OutputGuard(limits, last_v=last if math.isfinite(last) else limits.safe_v)
-    if not hasattr(dev, "output_channel"):
-        return f"{dev.identity} has no output to drive safe"
-    ch = dev.output_channel()
     try:
-        for v in guard.ramp(limits.safe_v):
+        ch = dev.output_channel()
+    except DeviceError as exc:
+        if dev.capabilities.simulated:
+            return f"nothing to drive safe ({exc})", "", False
+        return f"SUPERVISOR COULD NOT OPEN THE OUTPUT ({exc})", f"no output handle ({exc})", True
+    pacer = Pacer(s.cfg.dt_s, VirtualClock() if dev.clock.virtual else MonotonicClock())
+    pacer.start()
+    try:
+        for i, v in enumerate(guard.ramp(limits.safe_v), start=1):
+            pacer.wait(i)
             ch.write_v(v)
             ring.add_ramp(float("nan"), v, 3)
-            time.sleep(dt_s)
-        return f"supervisor ramped the output from {last:.3f} V to the safe {limits.safe_v:.3f} V"
+        return f"supervisor ramped the output from {last:.3f} V to the safe {limits.safe_v:.3f} V", "", False
     except DeviceError as exc:
         try:
             ch.write_v(limits.safe_v)
-            return f"supervisor ramp failed ({exc}); safe value written directly"
+            return (f"supervisor ramp failed ({exc}); safe value written directly",
+                    f"supervisor ramp failed ({exc})", False)
         except DeviceError as exc2:
-            return f"SUPERVISOR COULD NOT DRIVE THE OUTPUT SAFE ({exc2})"
+            return f"SUPERVISOR COULD NOT DRIVE THE OUTPUT SAFE ({exc2})", f"supervisor ramp failed ({exc})", True
     finally:
         ch.close()
 
 
+class _Signals:
+    """Forward stop signals to the loop process; remember the first."""
+
+    def __init__(self, pid: int):
+        self.pid, self.signum, self.at = pid, 0, 0.0
+        self.old = {sig: signal.signal(sig, self) for sig in STOP_SIGNALS}
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+    def __call__(self, signum, frame):
+        if not self.signum:
+            self.signum, self.at = signum, time.monotonic()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signum)
+
+    def restore(self) -> None:
+        """Put the previous handlers back (only once the file is closed)."""
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+
+
+def _wait_for_loop(s: _Session, rec: _Recorder, pid: int, sigs: _Signals, view) -> tuple[int, str]:
+    """Poll the loop process until it ends: heartbeat watchdog, writer death, live view.
+
+    Returns its wait status and why it was killed (``""`` if it was not).
+    """
+    d, limits, ctl = s.cfg.device, s.limits, rec.ctl
+    limit_s = WATCHDOG_VIRTUAL_S if s.dev.clock.virtual else WATCHDOG_S
+    ramp_s = (limits.hi_v - limits.lo_v) / d.ramp_v_per_s + 2.0
+    beat, beat_t, killed, shown = -1, time.monotonic(), "", 0.0
+    while True:
+        try:
+            done, wstatus = os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            done, wstatus = pid, 0
+        if done:
+            return wstatus, killed
+        now = time.monotonic()
+        if ctl.beat != beat:
+            beat, beat_t = ctl.beat, now
+        allowance = limit_s + (STARTUP_S if beat <= 0 else 0.0)
+        if not killed and (now - beat_t > allowance or (sigs.signum and now - sigs.at > ramp_s + allowance)):
+            killed = "loop process stopped responding; killed by the supervisor"
+            os.kill(pid, signal.SIGKILL)
+        if rec.writer.error is not None and not ctl.slots[C_STOP]:
+            ctl.slots[C_STOP] = STOP_WRITER_FAILED  # the loop aborts and ramps safe
+        if view is not None and now - shown >= view.period_s:
+            shown = now
+            view.update(rec, s)
+        time.sleep(0.01)
+
+
+def _read_report(r_fd: int) -> dict | None:
+    chunks = []
+    while True:
+        b = os.read(r_fd, 65536)
+        if not b:
+            break
+        chunks.append(b)
+    os.close(r_fd)
+    try:
+        return json.loads(b"".join(chunks)) if chunks else None
+    except ValueError:
+        return None
+
+
+def _died_report(s: _Session, rec: _Recorder, wstatus: int, killed: str) -> dict:
+    """The report when the loop process died without one: drive the output safe from here."""
+    why = killed or (f"loop process died ({signal.Signals(os.WTERMSIG(wstatus)).name})"
+                     if os.WIFSIGNALED(wstatus) else f"loop process exited with {os.waitstatus_to_exitcode(wstatus)}")
+    safing, ramp_failed, unsafe = _supervise_safe(s, rec.ctl, rec.ring)
+    report = {"status": f"aborted: {why}; {safing}", "samples": int(rec.stream.n), "overruns": 0, "missed": 0,
+              "stop_signal": "", "ramp_failed": ramp_failed, "unsafe": unsafe,
+              "notes": [safing], "realtime": "unknown (loop process died)"}
+    try:
+        write_latch(s.cfg, s.dev.name, report["status"], s.out_dir)
+    except (OSError, ConfigError) as exc:
+        report["notes"].append(f"could not latch the fault ({exc})")
+    return report
+
+
+def _final_status(report: dict, writer_error: str) -> tuple[str, int]:
+    """The honest status and exit code: a failed shutdown or a dead writer is never ``completed``."""
+    status = report["status"]
+    if writer_error:
+        status = f"aborted: trace writer failed ({writer_error}); the loop stopped and ramped the output safe"
+    code = 0 if status == "completed" else 1
+    if status == "interrupted":
+        code = 128 + int(signal.Signals[report["stop_signal"]])
+    if report["ramp_failed"]:
+        base = "" if status in ("completed", "interrupted") else status.removeprefix("aborted: ") + "; "
+        if report.get("unsafe"):
+            status, code = f"aborted: {base}OUTPUT NOT SAFE: {report['ramp_failed']}; could not write the safe value", 4
+        else:
+            status, code = f"aborted: {base}{report['ramp_failed']}; safe value written directly", 3
+    return status, code
+
+
+def _timing(stream: TraceStream) -> dict:
+    timing = {}
+    lat, comp = stream.ds["lateness"][()] * 1e6, stream.ds["compute"][()] * 1e6
+    for name, a in (("lateness", lat), ("compute", comp)):
+        timing.update({f"{name}_p50": float(np.percentile(a, 50)), f"{name}_p99": float(np.percentile(a, 99)),
+                       f"{name}_max": float(a.max())})
+    return timing
+
+
+def _close_trace(s: _Session, rec: _Recorder, report: dict, status: str, notes: list) -> tuple[dict, object]:
+    """Last drain, the ramps, final attributes and the status; every failure becomes a note."""
+    stream, ring = rec.stream, rec.ring
+    timing, metrics = {}, None
+    try:
+        ramp = ring.ramp[: int(ring.header[H_RAMP_N])]
+        if ramp.size:
+            stream.write_extra("ramp_in_u", ramp[ramp[:, 2] == 1, 1], "V", "start-up ramp and settle hold outputs")
+            stream.write_extra("ramp_out_u", ramp[ramp[:, 2] == 3, 1], "V", "shutdown ramp outputs")
+        if stream.n:
+            timing = _timing(stream)
+            metrics = TrackingMetrics.compute(stream.ds["e"][()], stream.ds["u"][()], s.ref.period_s / s.cfg.dt_s)
+        final = {"samples": stream.n, "overruns": report["overruns"], "missed_outputs": report["missed"],
+                 "realtime": report["realtime"], "stop_signal": report["stop_signal"], "reason": status,
+                 **{f"{k}_us": v for k, v in timing.items()}}
+        if metrics is not None:
+            final.update({"mae_um": metrics.mae_um, "max_abs_e_um": metrics.max_abs_e_um})
+        stream.close(final)
+        mark_status(s.out_dir / "traces.h5", status)
+    except (OSError, RuntimeError, ValueError, KeyError) as exc:
+        notes.append(f"could not record the final status in traces.h5 ({exc}); `piezoctl recover` it")
+    return timing, metrics
+
+
 def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float, duration_s: float,
               out_dir: Path, *, device="sim", hysteresis=None, feedforward_origin: str = "none",
-              ctrl=None, echo=print, overrun_budget: int | None = None) -> SessionResult:
+              ctrl=None, echo=print, view=None) -> SessionResult:
     """Run one tracking session; see the module docstring.
 
     Parameters
@@ -235,157 +449,53 @@ def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float
     config_yaml : str
         Resolved config, stored with the run.
     controller : str
-        Gain set name.
+        Gain set name (``pid`` included, as for ``simulate``).
     omega_rad_s, duration_s : float
         Reference angular velocity (rad/s) and session length (s).
     out_dir : Path
         Run folder (new or empty): ``config.yaml`` and ``traces.h5``.
     device : str or device object
-        ``sim``, ``mock``, ``comedi:/dev/comedi0``, or a device built by the caller (tests).
+        ``sim``, ``mock``, ``mock:realtime``, ``comedi:/dev/comedi0``, or a device built by the caller (tests).
     hysteresis : StaticHysteresis, optional
         Feedforward table.
     ctrl : object, optional
         A controller with ``reset``/``step``/``parts``/``part_names`` (tests); default from the gain set.
     echo : callable
         Prints progress lines.
-    overrun_budget : int, optional
-        Overrides ``device.overrun_budget``.
+    view : LiveView, optional
+        Shown by the supervisor while the loop runs (:mod:`piezoctl.session.live`).
     """
     dev = open_device(device, cfg) if isinstance(device, str) else device
-    limits, ref, u_start = preflight(cfg, controller, omega_rad_s, duration_s, getattr(dev, "ao_range_v", None))
-    d, dt = cfg.device, cfg.dt_s
-    if ctrl is None:
-        ctrl = make_controller(cfg.gains[controller], cfg.model, dt, ref.period_s, hysteresis)
-    ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0)  # compile before the loop
-    ctrl.reset()
-    n = int(round(duration_s / dt))
-    rs = ref.sample(n, dt)
-    paced = d.pace and not str(getattr(dev, "identity", "")).startswith("sim")
-    plan = LoopPlan(rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, u_start,
-                    settle_n=int(round(d.settle_s / dt)), grace_n=int(round(d.grace_s / dt)),
-                    fe_n=int(round(d.following_error_s / dt)), fe_limit_v=um_to_v(d.following_error_um),
-                    sat_n=int(round(d.saturation_s / dt)), stuck_n=d.stuck_samples, stuck_du_v=d.stuck_du_v,
-                    timeout_ns=int(d.read_timeout_s * 1e9),
-                    overrun_budget=d.overrun_budget if overrun_budget is None else int(overrun_budget),
-                    pace=paced)
-    guard = OutputGuard(limits)
-    dev.open()  # DeviceError: one line, nothing written yet
-    out_dir = _new_folder(out_dir)
-    (out_dir / "config.yaml").write_text(config_yaml)
-    names = ["t", "x_d", "x", "e", "u", "u_out", "u_applied", *ctrl.part_names, "t_wall", "lateness", "compute"]
-    attrs = {"controller": controller, "omega_rad_s": float(omega_rad_s), "duration_s": n * dt, "dt_s": dt,
-             "period_s": ref.period_s, "device": dev.identity, "feedforward": feedforward_origin,
-             "envelope_v": [limits.lo_v, limits.hi_v], "safe_v": limits.safe_v,
-             "slew_v_per_s": d.slew_v_per_s, "ramp_v_per_s": d.ramp_v_per_s, "u_start_v": u_start}
-    stream = TraceStream(out_dir / "traces.h5", f"{controller}_w{omega_rad_s:g}",
-                         [(k, UNITS[k]) for k in names], attrs, config_yaml)
-    ring = SharedRing(len(COLUMNS))
-    col = {k: i for i, k in enumerate(COLUMNS)}
-
-    def convert(rows):
-        b = {k: rows[:, col[k]] for k in names if k in col}
-        b["x_d"], b["x"] = b["x_d"] * UM_PER_V, b["x"] * UM_PER_V
-        b["e"] = b["x"] - b["x_d"]
-        return b
-
-    r_fd, w_fd = os.pipe()
-    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-    pid = os.fork()
-    if pid == 0:  # the loop process
-        code = 1
-        try:
-            os.close(r_fd)
-            code = _child(dev, ctrl, guard, ring, plan, cfg, w_fd, out_dir)
-        finally:
-            os._exit(code)
-    os.close(w_fd)
-    got = {"signum": 0, "at": 0.0}
-
-    def forward(signum, frame):
-        if not got["signum"]:
-            got["signum"], got["at"] = signum, time.monotonic()
-        try:
-            os.kill(pid, signum)
-        except ProcessLookupError:
-            pass
-
-    old = {s: signal.signal(s, forward) for s in STOP_SIGNALS}
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
-    cpu = loop_cpu(d.cpu) if d.realtime else None
+    s = _prepare(cfg, controller, omega_rad_s, duration_s, dev, hysteresis, ctrl, feedforward_origin)
+    dev.open()  # DeviceError: one line, nothing written yet; kernels are compiled here
+    s.out_dir = _new_folder(out_dir)
+    (s.out_dir / "config.yaml").write_text(config_yaml)
+    rec = _Recorder(s, config_yaml)
+    pid, r_fd = _fork_loop(s, rec)
+    sigs = _Signals(pid)
+    cpu = loop_cpu(cfg.device.cpu) if cfg.device.realtime else None
     try:
         others = set(os.sched_getaffinity(0)) - {cpu}
         if cpu is not None and others:
             os.sched_setaffinity(0, others)
     except OSError:
         pass
-    writer = StreamWriter(ring, stream, convert)
-    writer.start()
-    echo(f"session: loop process pid {pid} on {dev.identity}; trace {out_dir / 'traces.h5'}")
+    rec.writer.start()
+    echo(f"session: loop process pid {pid} on {dev.identity}; trace {s.out_dir / 'traces.h5'}")
+    echo(s.plan.policy.describe())
+    wstatus, killed = _wait_for_loop(s, rec, pid, sigs, view)
+    if view is not None:
+        view.close()
+    report = _read_report(r_fd) or _died_report(s, rec, wstatus, killed)
+    writer_error = ""
+    try:
+        rec.writer.finish()
+    except DataError as exc:
+        writer_error = str(exc)
+    status, code = _final_status(report, writer_error)
     notes: list[str] = []
-    beat, beat_t, killed = -1.0, time.monotonic(), ""
-    ramp_s = (limits.hi_v - limits.lo_v) / d.ramp_v_per_s + 2.0
-    while True:
-        try:
-            done, wstatus = os.waitpid(pid, os.WNOHANG)
-        except ChildProcessError:
-            done, wstatus = pid, 0
-        if done:
-            break
-        now = time.monotonic()
-        if ring.header[H_BEAT] != beat:
-            beat, beat_t = float(ring.header[H_BEAT]), now
-        if not killed and (now - beat_t > WATCHDOG_S or (got["signum"] and now - got["at"] > ramp_s + WATCHDOG_S)):
-            killed = "loop process stopped responding; killed by the supervisor"
-            os.kill(pid, signal.SIGKILL)
-        time.sleep(0.01)
-    chunks = []
-    while True:
-        b = os.read(r_fd, 65536)
-        if not b:
-            break
-        chunks.append(b)
-    os.close(r_fd)
-    report = json.loads(b"".join(chunks)) if chunks else None
-    if report is None:
-        why = killed or (f"loop process died ({signal.Signals(os.WTERMSIG(wstatus)).name})"
-                         if os.WIFSIGNALED(wstatus) else f"loop process exited with {os.waitstatus_to_exitcode(wstatus)}")
-        safing = _supervise_safe(dev, limits, ring, dt)
-        report = {"status": f"aborted: {why}; {safing}", "samples": int(stream.n), "overruns": 0,
-                  "stop_signal": "", "ramp_failed": "" if "ramp" not in safing or "ramped" in safing else safing,
-                  "notes": [safing], "realtime": "unknown (loop process died)"}
-        try:
-            write_latch(cfg, report["status"], out_dir)
-        except OSError as exc:
-            notes.append(f"could not latch the fault ({exc})")
-    writer.finish()
-    ramp = ring.ramp[: int(ring.header[H_RAMP_N])]
-    if ramp.size:
-        stream.write_extra("ramp_in_u", ramp[ramp[:, 2] == 1, 1], "V", "start-up ramp and settle hold outputs")
-        stream.write_extra("ramp_out_u", ramp[ramp[:, 2] == 3, 1], "V", "shutdown ramp outputs")
-    status = report["status"]
-    timing, metrics = {}, None
-    if stream.n:
-        lat, comp = stream.ds["lateness"][()] * 1e6, stream.ds["compute"][()] * 1e6
-        for name, a in (("lateness", lat), ("compute", comp)):
-            timing.update({f"{name}_p50": float(np.percentile(a, 50)), f"{name}_p99": float(np.percentile(a, 99)),
-                           f"{name}_max": float(a.max())})
-        metrics = TrackingMetrics.compute(stream.ds["e"][()], stream.ds["u"][()], ref.period_s / dt)
-    final = {"samples": stream.n, "overruns": report["overruns"], "realtime": report["realtime"],
-             "stop_signal": report["stop_signal"], "reason": status, **{f"{k}_us": v for k, v in timing.items()}}
-    if metrics is not None:
-        final.update({"mae_um": metrics.mae_um, "max_abs_e_um": metrics.max_abs_e_um})
-    stream.close(final)
-    mark_status(out_dir / "traces.h5", status)
-    for s, h in old.items():  # only now: a late signal must not cut the file's close short
-        signal.signal(s, h)
-    notes += report["notes"]
-    if status == "completed":
-        code = 0
-    elif status == "interrupted":
-        code = 128 + int(signal.Signals[report["stop_signal"]])
-    else:
-        code = 1
-    if report["ramp_failed"]:
-        code = 4 if any("COULD NOT" in n for n in notes) else 3
-    return SessionResult(status, code, out_dir, int(stream.n), int(report["overruns"]), timing,
-                         report["realtime"], metrics, notes, pid)
+    timing, metrics = _close_trace(s, rec, report, status, notes)
+    sigs.restore()  # only now: a late signal must not cut the file's close short
+    return SessionResult(status, code, s.out_dir, int(rec.stream.n), int(report["overruns"]),
+                         int(report["missed"]), timing, report["realtime"], metrics,
+                         report["notes"] + notes, pid, s.plan.policy.describe())
