@@ -1,9 +1,13 @@
-"""Signals and kill -9 against a ``track`` subprocess on the mock device."""
+"""Signals and kill -9 against a ``track`` subprocess on the mock device (virtual clock).
+
+The tests never sleep before a signal: they wait for the loop's heartbeat in
+its control block (mapped from ``$PIEZOCTL_CONTROL``) to pass a sample count
+drawn from a seeded generator, then signal.
+"""
 
 from __future__ import annotations
 
 import os
-import random
 import re
 import signal
 import subprocess
@@ -16,26 +20,45 @@ import pytest
 from conftest import PAPER, ROOT
 
 from piezoctl.devices.mock import MockHardware
-from piezoctl.io.stream import read_status, recover
+from piezoctl.io.stream import read_status
+from piezoctl.session.control import C_SAMPLES, PHASE_DONE, PHASE_LOOP, ControlBlock
 
 SLEW_STEP = 1.0  # default slew 1e4 V/s × ΔT 1e-4 s, V
+RNG = np.random.default_rng(20261215)
+#: Deadlock guard only (never a timing assertion): how long a wait may poll, s.
+HANG_S = 300.0
 
 
 def start(tmp_path, duration=60):
     cfg = tmp_path / "cfg.yaml"
-    cfg.write_text(PAPER.read_text() + f"\ndevice: {{pace: false, realtime: false, read_timeout_s: 1.0, "
-                                       f"fault_latch: {tmp_path / 'latch'}}}\n")
-    env = {**os.environ, "PIEZOCTL_MOCK_LOG": str(tmp_path / "ao"), "PYTHONUNBUFFERED": "1"}
-    p = subprocess.Popen([sys.executable, "-m", "piezoctl", "track", str(cfg), "--device", "mock",
+    cfg.write_text(PAPER.read_text() + f"\ndevice: {{realtime: false, fault_latch: {tmp_path / 'latch'}}}\n")
+    env = {**os.environ, "PIEZOCTL_MOCK_LOG": str(tmp_path / "ao"), "PIEZOCTL_CONTROL": str(tmp_path / "ctl"),
+           "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "piezoctl", "track", str(cfg), "--device", "mock", "-q",
                           "--omega", "30", "--duration", str(duration), "--out", str(tmp_path / "run")],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     line = p.stdout.readline()
     m = re.search(r"loop process pid (\d+)", line)
     assert m, line + p.stderr.read()
-    return p, int(m.group(1))
+    return p, int(m.group(1)), ControlBlock(str(tmp_path / "ctl"))
 
 
-def check_ramp(tmp_path, forced_last=False):
+def wait_for(cond, what: str) -> None:
+    """Poll ``cond`` (a shared-memory read) until it holds; fail only on a hang."""
+    end = time.monotonic() + HANG_S
+    while not cond():
+        assert time.monotonic() < end, f"hung waiting for {what}"
+        time.sleep(0.002)
+
+
+def wait_loop_samples(ctl: ControlBlock) -> int:
+    """Wait until the loop has committed a seeded-random number of samples (in the loop phase)."""
+    target = int(RNG.integers(500, 20_000))
+    wait_for(lambda: ctl.phase == PHASE_LOOP and ctl.slots[C_SAMPLES] >= target, f"loop sample {target}")
+    return target
+
+
+def check_ramp(tmp_path):
     w = MockHardware(str(tmp_path / "ao")).writes
     assert w.size > 100
     steps = np.abs(np.diff(w))
@@ -46,10 +69,10 @@ def check_ramp(tmp_path, forced_last=False):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
 def test_signal_ramps_safe_and_marks_interrupted(tmp_path, sig):
-    p, child = start(tmp_path)
-    time.sleep(random.uniform(0.3, 1.2))
+    p, child, ctl = start(tmp_path)
+    target = wait_loop_samples(ctl)
     p.send_signal(sig)
-    out, err = p.communicate(timeout=60)
+    out, err = p.communicate(timeout=HANG_S)
     assert p.returncode == 128 + sig, out + err
     assert "status: interrupted" in out
     check_ramp(tmp_path)
@@ -58,37 +81,31 @@ def test_signal_ramps_safe_and_marks_interrupted(tmp_path, sig):
     with h5py.File(trace) as f:
         g = f["runs/proposed_w30"]
         n = g["t"].shape[0]
-        assert n == g.attrs["samples_flushed"] > 0 and g.attrs["stop_signal"] == sig.name
+        assert n == g.attrs["samples_flushed"] >= target and g.attrs["stop_signal"] == sig.name
         assert np.array_equal(g["t"][()], np.arange(n) * 1e-4)
 
 
 def test_kill_9_of_the_loop_child_parent_drives_safe(tmp_path):
-    p, child = start(tmp_path)
-    time.sleep(random.uniform(0.3, 1.0))
+    p, child, ctl = start(tmp_path)
+    wait_loop_samples(ctl)
     os.kill(child, signal.SIGKILL)
-    out, err = p.communicate(timeout=60)
-    assert p.returncode != 0
+    out, err = p.communicate(timeout=HANG_S)
+    assert p.returncode == 1, out + err
     assert "loop process died (SIGKILL)" in out and "supervisor ramped" in out
     check_ramp(tmp_path)
     assert read_status(tmp_path / "run" / "traces.h5").startswith("aborted: loop process died")
 
 
-def test_kill_9_of_the_supervisor_leaves_a_recoverable_file(tmp_path):
-    p, child = start(tmp_path)
-    time.sleep(random.uniform(0.4, 1.0))
+def test_kill_9_of_the_supervisor_the_loop_still_ramps_safe(tmp_path):
+    """The loop process gets SIGTERM (PDEATHSIG) and ramps safe; the file stays ``running``.
+
+    That every sample flushed before the kill is recoverable bit for bit is the
+    journal's property (issue 15 item 7, the kill -9 battery in tests/test_faults*).
+    """
+    p, child, ctl = start(tmp_path)
+    wait_loop_samples(ctl)
     p.kill()
-    p.wait(timeout=10)
-    for _ in range(200):  # the loop process gets SIGTERM (PDEATHSIG) and ramps safe
-        try:
-            os.kill(child, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.05)
+    p.wait(timeout=HANG_S)
+    wait_for(lambda: ctl.phase == PHASE_DONE, "the loop's shutdown ramp (PDEATHSIG)")
     check_ramp(tmp_path)
-    trace = tmp_path / "run" / "traces.h5"
-    assert read_status(trace) == "running"
-    kept = recover(trace)["proposed_w30"]
-    with h5py.File(trace) as f:
-        g = f["runs/proposed_w30"]
-        assert f.attrs["status"] == "interrupted: recovered" and g["x"].shape[0] == kept
-        assert np.array_equal(g["t"][()], np.arange(kept) * 1e-4)
+    assert read_status(tmp_path / "run" / "traces.h5") == "running"

@@ -231,6 +231,8 @@ def _set_pdeathsig() -> None:
 
 def _child(s: _Session, rec: _Recorder, w_fd: int) -> int:
     """Body of the loop process; returns its exit status."""
+    with contextlib.suppress(OSError, ValueError, RuntimeError):  # the file is the supervisor's alone:
+        os.close(rec.stream.f.id.get_vfd_handle())  # never flushed from here, nor locked after it died
     stop = Stop()
     stop.install()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
