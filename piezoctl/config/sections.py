@@ -88,10 +88,10 @@ def _device(section: Section | None):
 
 def _nullable(section: Section, key: str, rule, integer: bool = False):
     """A number that may be ``null`` (the device kind's default): None when absent or null."""
-    node = section.nodes.get(key)
-    if node is None or node.tag == "tag:yaml.org,2002:null":
+    if key not in section.nodes or section.nodes[key].tag == "tag:yaml.org,2002:null":
         return None
-    return section.integer(key, None, rule) if integer else section.number(key, None, rule)
+    read = section.reader.integer if integer else section.reader.number
+    return read(section.nodes[key], section.sub(key), rule)
 
 
 COMPARE_KEYS = ("controllers", "sweep", "executor", "workers", "thresholds", "traces",

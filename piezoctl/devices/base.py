@@ -81,12 +81,19 @@ class Device(Protocol):
     ----------
     identity : str
         Who the device is, for provenance (``sim``, ``mock``, the card's name ...).
+    name : str
+        Short, stable name of the device (``sim``, ``mock``, ``mock:realtime``,
+        ``comedi:/dev/comedi0``): the key of its fault latch.
+    capabilities : Capabilities
+        What it can do (valid after :meth:`open`: a card may refuse the timed acquisition).
     dt_s : float
         Sample period, s.
     limits : DeviceLimits
     """
 
     identity: str
+    name: str
+    capabilities: Capabilities
     dt_s: float
     limits: DeviceLimits
 
@@ -135,11 +142,6 @@ class SessionDevice(Device, Protocol):
 
     Attributes
     ----------
-    name : str
-        Short, stable name of the device (``sim``, ``mock``, ``mock:realtime``,
-        ``comedi:/dev/comedi0``): the key of its fault latch.
-    capabilities : Capabilities
-        Valid after :meth:`open` (a card may refuse the timed acquisition).
     clock : Clock
         The clock the device's samples are timed on; the session paces,
         timestamps and watches on it.
@@ -147,8 +149,6 @@ class SessionDevice(Device, Protocol):
         The card's AO range, V (the guard's envelope must lie inside it).
     """
 
-    name: str
-    capabilities: Capabilities
     clock: Clock
     ao_range_v: tuple[float, float]
 

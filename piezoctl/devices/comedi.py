@@ -33,6 +33,7 @@ import os
 import select
 import struct
 import sys
+from typing import Any
 
 from piezoctl.devices.base import Capabilities, DeviceError, DeviceLimits, register
 from piezoctl.devices.clock import MonotonicClock
@@ -51,7 +52,7 @@ def import_comedi():
         comedilib's Python binding is not installed.
     """
     try:
-        from comedi import comedi as c  # type: ignore[import-not-found]
+        from comedi import comedi as c
         return c
     except ImportError:
         pass
@@ -59,7 +60,7 @@ def import_comedi():
         sys.path.append(SYSTEM_DIST_PACKAGES)
         sys.modules.pop("comedi", None)
         try:
-            from comedi import comedi as c  # type: ignore[import-not-found]
+            from comedi import comedi as c
             return c
         except ImportError:
             pass
@@ -142,8 +143,8 @@ class ComediDevice:
         self._t_start = self._t_read = 0
         self.ao_range_v = tuple(self.d.ao_range_v)
         self.limits = DeviceLimits(*self.d.envelope_v, *self.d.ai_range_v)
-        self.c = None
-        self.handle = None
+        self.c: Any = None
+        self.handle: Any = None
         self.scale = self.d.sensor_um_per_v / UM_PER_V
         self._fd = None
 
@@ -246,7 +247,7 @@ class ComediDevice:
             self._setup_ao()
             self.ai = self._channel(d.ai_subdevice, d.ai_channel, d.ai_range, self.c.COMEDI_SUBD_AI,
                                     d.ai_range_v, "AI")
-            self.limits = DeviceLimits(*d.envelope_v, self._cal(self.ai.to_phys(0)),
+            self.limits = DeviceLimits(d.envelope_v[0], d.envelope_v[1], self._cal(self.ai.to_phys(0)),
                                        self._cal(self.ai.to_phys(self.ai.maxdata)))
             self.ao_range_v = (self.ao.lo_v, self.ao.hi_v)
             self.paced = self._try_timed_ai()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -121,7 +122,7 @@ class LiveView:
         self.tty = sys.stdout.isatty() if tty is None else tty
         self.echo = echo
         self.period_s = 0.1 if self.tty else 1.0  # at most 10 updates a second
-        self._live = None
+        self._live: Any = None
 
     def update(self, rec, s) -> None:
         """Draw the session now."""

@@ -203,11 +203,10 @@ class SessionLoop:
             self.out.abort("the trace writer failed; stopped so that nothing goes unrecorded")
         return bool(self.stop.signum) or self.out.status != "completed"
 
-    def _read(self, where: str, pacer: Pacer | None, tick: int):
+    def _read(self, where: str, pacer: Pacer, tick: int):
         """The next sample, checked: ``(x, None)`` or ``(None, why)``."""
         clock = self.clock
-        if pacer is not None:
-            pacer.wait(tick)
+        pacer.wait(tick)
         t = clock.now_ns()
         try:
             x = self.dev.read_v()
@@ -245,8 +244,8 @@ class SessionLoop:
         """Safe voltage → the reference's start, then the settle hold; False if it aborted."""
         self._set_phase(PHASE_RAMP_IN, "ramp_in")
         out, guard, plan = self.out, self.guard, self.plan
-        pacer = None if self.paced else Pacer(self.dt_s, self.clock, enabled=plan.pace)
-        self._t0 = self.clock.now_ns() if pacer is None else pacer.start()
+        pacer = Pacer(self.dt_s, self.clock, enabled=plan.pace and not self.paced)  # a paced device waits itself
+        self._t0 = pacer.start()
         drained = 0
         while self.paced and self.dev.backlog() > 1:  # samples taken before the session began
             self.dev.read_v()
@@ -283,11 +282,11 @@ class SessionLoop:
         xd, dxd, ddxd, ph, n = plan.x_d, plan.dx_d, plan.ddx_d, plan.phase, plan.x_d.size
         step, parts, clock, dt_ns, dt_s = self.ctrl.step, self.ctrl.parts, self.clock, self.dt_ns, self.dt_s
         paced, backlog, sample_time = self.paced, dev.backlog, dev.sample_time_ns
-        pacer = None if paced else Pacer(dt_s, clock, enabled=plan.pace)
+        pacer = Pacer(dt_s, clock, enabled=plan.pace and not paced)  # a paced device waits itself
         watch = _Watchdogs(plan)
         late = plan.policy.tracker(n)
         ua, k, tick = math.nan, 0, 0
-        t0 = clock.now_ns() if pacer is None else pacer.start()
+        t0 = pacer.start()
         try:
             while tick < n:
                 x, why = self._read(f"at sample {tick}", pacer, tick)
@@ -333,7 +332,7 @@ class SessionLoop:
                     break
                 slots[C_MISSED], slots[C_OVERRUNS] = late.missed, late.overruns
                 tick += 1
-                if not paced and pacer.enabled and clock.now_ns() >= pacer.due(tick + 1):
+                if pacer.enabled and clock.now_ns() >= pacer.due(tick + 1):
                     skipped = (clock.now_ns() - pacer.due(tick)) // dt_ns  # ticks slept through
                     why = late.skipped(k, int(skipped), tick)
                     tick += int(skipped)

@@ -35,6 +35,7 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,11 +47,12 @@ from piezoctl.devices.clock import MonotonicClock, VirtualClock
 from piezoctl.devices.guard import GuardLimits, OutputGuard, check_limits
 from piezoctl.errors import ConfigError, DataError, LimitError
 from piezoctl.experiment.check import check_gain_set
-from piezoctl.io.stream import H_RAMP_N, SharedRing, StreamWriter, TraceStream, mark_status
+from piezoctl.io.stream import SharedRing, StreamWriter, TraceStream
 from piezoctl.reference import PeriodicReference
 from piezoctl.session.control import C_LAST_U, C_STOP, STOP_WRITER_FAILED, ControlBlock
 from piezoctl.session.latch import describe, latch_path, read_latch, write_latch
 from piezoctl.session.loop import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, SessionLoop, Stop, ramp_out
+from piezoctl.session.outcome import close_trace, final_status
 from piezoctl.session.policy import LatePolicy
 from piezoctl.session.realtime import Pacer, acquire_realtime, loop_cpu
 from piezoctl.sim.tracking import TRACE_UNITS, TrackingMetrics
@@ -114,11 +116,11 @@ class _Session:
     """What a session is built from, before the fork."""
 
     cfg: Config
-    dev: object
+    dev: Any
     limits: GuardLimits
     ref: PeriodicReference
     u_start: float
-    ctrl: object
+    ctrl: Any
     plan: LoopPlan
     controller: str
     omega_rad_s: float
@@ -380,64 +382,15 @@ def _died_report(s: _Session, rec: _Recorder, wstatus: int, killed: str) -> dict
     why = killed or (f"loop process died ({signal.Signals(os.WTERMSIG(wstatus)).name})"
                      if os.WIFSIGNALED(wstatus) else f"loop process exited with {os.waitstatus_to_exitcode(wstatus)}")
     safing, ramp_failed, unsafe = _supervise_safe(s, rec.ctl, rec.ring)
-    report = {"status": f"aborted: {why}; {safing}", "samples": int(rec.stream.n), "overruns": 0, "missed": 0,
-              "stop_signal": "", "ramp_failed": ramp_failed, "unsafe": unsafe,
-              "notes": [safing], "realtime": "unknown (loop process died)"}
+    report: dict[str, Any] = {"status": f"aborted: {why}; {safing}", "samples": int(rec.stream.n),
+                              "overruns": 0, "missed": 0,
+                              "stop_signal": "", "ramp_failed": ramp_failed, "unsafe": unsafe,
+                              "notes": [safing], "realtime": "unknown (loop process died)"}
     try:
         write_latch(s.cfg, s.dev.name, report["status"], s.out_dir)
     except (OSError, ConfigError) as exc:
         report["notes"].append(f"could not latch the fault ({exc})")
     return report
-
-
-def _final_status(report: dict, writer_error: str) -> tuple[str, int]:
-    """The honest status and exit code: a failed shutdown or a dead writer is never ``completed``."""
-    status = report["status"]
-    if writer_error:
-        status = f"aborted: trace writer failed ({writer_error}); the loop stopped and ramped the output safe"
-    code = 0 if status == "completed" else 1
-    if status == "interrupted":
-        code = 128 + int(signal.Signals[report["stop_signal"]])
-    if report["ramp_failed"]:
-        base = "" if status in ("completed", "interrupted") else status.removeprefix("aborted: ") + "; "
-        if report.get("unsafe"):
-            status, code = f"aborted: {base}OUTPUT NOT SAFE: {report['ramp_failed']}; could not write the safe value", 4
-        else:
-            status, code = f"aborted: {base}{report['ramp_failed']}; safe value written directly", 3
-    return status, code
-
-
-def _timing(stream: TraceStream) -> dict:
-    timing = {}
-    lat, comp = stream.ds["lateness"][()] * 1e6, stream.ds["compute"][()] * 1e6
-    for name, a in (("lateness", lat), ("compute", comp)):
-        timing.update({f"{name}_p50": float(np.percentile(a, 50)), f"{name}_p99": float(np.percentile(a, 99)),
-                       f"{name}_max": float(a.max())})
-    return timing
-
-
-def _close_trace(s: _Session, rec: _Recorder, report: dict, status: str, notes: list) -> tuple[dict, object]:
-    """Last drain, the ramps, final attributes and the status; every failure becomes a note."""
-    stream, ring = rec.stream, rec.ring
-    timing, metrics = {}, None
-    try:
-        ramp = ring.ramp[: int(ring.header[H_RAMP_N])]
-        if ramp.size:
-            stream.write_extra("ramp_in_u", ramp[ramp[:, 2] == 1, 1], "V", "start-up ramp and settle hold outputs")
-            stream.write_extra("ramp_out_u", ramp[ramp[:, 2] == 3, 1], "V", "shutdown ramp outputs")
-        if stream.n:
-            timing = _timing(stream)
-            metrics = TrackingMetrics.compute(stream.ds["e"][()], stream.ds["u"][()], s.ref.period_s / s.cfg.dt_s)
-        final = {"samples": stream.n, "overruns": report["overruns"], "missed_outputs": report["missed"],
-                 "realtime": report["realtime"], "stop_signal": report["stop_signal"], "reason": status,
-                 **{f"{k}_us": v for k, v in timing.items()}}
-        if metrics is not None:
-            final.update({"mae_um": metrics.mae_um, "max_abs_e_um": metrics.max_abs_e_um})
-        stream.close(final)
-        mark_status(s.out_dir / "traces.h5", status)
-    except (OSError, RuntimeError, ValueError, KeyError) as exc:
-        notes.append(f"could not record the final status in traces.h5 ({exc}); `piezoctl recover` it")
-    return timing, metrics
 
 
 def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float, duration_s: float,
@@ -494,9 +447,9 @@ def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float
         rec.writer.finish()
     except DataError as exc:
         writer_error = str(exc)
-    status, code = _final_status(report, writer_error)
+    status, code = final_status(report, writer_error)
     notes: list[str] = []
-    timing, metrics = _close_trace(s, rec, report, status, notes)
+    timing, metrics = close_trace(s, rec, report, status, notes)
     sigs.restore()  # only now: a late signal must not cut the file's close short
     return SessionResult(status, code, s.out_dir, int(rec.stream.n), int(report["overruns"]),
                          int(report["missed"]), timing, report["realtime"], metrics,
