@@ -283,3 +283,40 @@ def test_mae_reproduces_simulate(tmp_path):
                     hysteresis=table, echo=lambda *a: None)
     assert res.status == "completed"
     assert res.metrics.mae_um == pytest.approx(sim.metrics.mae_um, rel=0.1, abs=0.005)
+
+
+def test_live_view_snapshot_is_computed_from_the_last_period(paper_cfg):
+    from types import SimpleNamespace
+
+    from piezoctl.io.stream import H_N, SharedRing
+    from piezoctl.session.control import C_MISSED, C_PHASE, PHASE_LOOP, ControlBlock
+    from piezoctl.session.live import LiveView, snapshot
+    from piezoctl.session.loop import COLUMNS
+    from piezoctl.session.policy import LatePolicy
+
+    ring, ctl = SharedRing(len(COLUMNS), capacity=4096), ControlBlock(None)
+    ctl.reset()
+    col = {k: i for i, k in enumerate(COLUMNS)}
+    rng = np.random.default_rng(3)
+    n, period = 3000, 1000
+    rows = rng.normal(size=(n, len(COLUMNS)))
+    rows[:, col["lateness"]] = rng.uniform(0, 1e-3, n)
+    for k in range(n):
+        ring.data[k % ring.capacity] = rows[k]
+    ring.header[H_N] = n
+    ctl.slots[C_MISSED], ctl.slots[C_PHASE] = 7, PHASE_LOOP
+    policy = LatePolicy.resolve(paper_cfg.device, True, DT)
+    s = SimpleNamespace(cfg=paper_cfg, plan=SimpleNamespace(x_d=np.zeros(10_000), policy=policy),
+                        ref=SimpleNamespace(period_s=period * DT), limits=SimpleNamespace(lo_v=-2.0, hi_v=10.0))
+    rec = SimpleNamespace(ring=ring, ctl=ctl, col=col)
+    sn = snapshot(rec, s)
+    last = rows[-period:]
+    e = np.abs(last[:, col["x"]] - last[:, col["x_d"]]) * 10.0
+    assert sn.mae_um == pytest.approx(e.mean()) and sn.max_abs_e_um == pytest.approx(e.max())
+    assert sn.u_lo_v == pytest.approx(last[:, col["u_out"]].min())
+    assert sn.lateness_p99_ms == pytest.approx(np.percentile(last[:, col["lateness"]], 99) * 1e3)
+    assert (sn.phase, sn.missed, sn.missed_budget) == ("tracking", 7, 500)
+    assert sn.elapsed_s == pytest.approx(0.3) and sn.remaining_s == pytest.approx(0.7)
+    lines = []
+    LiveView(tty=False, echo=lines.append).update(rec, s)
+    assert len(lines) == 1 and lines[0].startswith("live: tracking") and "missed outputs 7 of 500" in lines[0]

@@ -171,6 +171,7 @@ def calibrate(cfg: Config, device: Device | None = None) -> CalibrationResult:
               "shape": cfg.reference.shape, "dt_s": dt, "u_lo_v": u_lo, "u_span_v": u_span},
     )
     table.meta["key"] = calibration_key(cfg)
+    table.meta["device_simulated"] = device.capabilities.simulated  # the report reads it, not the name
     result = CalibrationResult(table, u_loop, y_loop, u_lo, u_span, it)
     result.model_error_um = validate(cfg, result)
     return result

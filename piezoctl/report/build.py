@@ -75,13 +75,13 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
                                   lambda: fm.identify_traces_figure(rf.identify_traces)))
     loops: dict = {}
     if rf.hysteresis is not None or rf.runs:
-        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device, cfg_problem)
+        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device_simulated, cfg_problem)
         notes.append(note)
     h = rf.hysteresis
     if h is not None:
         cal = calibration_open_loop(h)
         extra = []
-        if cfg is not None and rf.device.startswith("sim"):
+        if cfg is not None and rf.device_simulated:
             from piezoctl.report.openloop import simulate_open_loop
 
             extra = [simulate_open_loop(cfg, 0.5 * h.omega_rad_s, h.attrs)]

@@ -204,6 +204,18 @@ class RunFolder:
         return "unknown"
 
     @property
+    def device_simulated(self) -> bool:
+        """Whether the data came from a simulated device (the config's virtual stage), as the files declare
+        it (``device_simulated``, the device's capability); files older than that attribute: by its name."""
+        for src in (self.root_attrs, self.frf.attrs if self.frf else {},
+                    self.runs[0].attrs if self.runs else {}):
+            if "device_simulated" in src:
+                return bool(src["device_simulated"])
+        if self.hysteresis is not None and "meta_device_simulated" in self.hysteresis.attrs:
+            return bool(self.hysteresis.attrs["meta_device_simulated"])
+        return self.kind in ("simulate", "compare") or self.device.startswith("sim")
+
+    @property
     def status(self) -> str | None:
         """A hardware session's outcome (``completed``, ``aborted: ...``), else None."""
         s = self.root_attrs.get("status")

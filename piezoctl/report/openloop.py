@@ -117,8 +117,9 @@ def calibration_open_loop(hyst) -> OpenLoop | None:
     return OpenLoop(hyst.omega_rad_s, u, y, "calibration loop")
 
 
-def open_loops(cfg, omegas, hyst, device: str, cfg_problem: str | None = None) -> tuple[dict[float, OpenLoop], str]:
-    """Open-loop loops at each ω: computed on the virtual stage where it is the device.
+def open_loops(cfg, omegas, hyst, simulated: bool, cfg_problem: str | None = None) -> tuple[dict[float, OpenLoop], str]:
+    """Open-loop loops at each ω: computed on the virtual stage where the device was simulated
+    (``simulated``: the device's declared capability, as the run folder records it).
 
     Returns
     -------
@@ -127,7 +128,7 @@ def open_loops(cfg, omegas, hyst, device: str, cfg_problem: str | None = None) -
     note : str
         How they were obtained, for the report.
     """
-    if cfg is not None and device.startswith("sim"):
+    if cfg is not None and simulated:
         attrs = hyst.attrs if hyst is not None else None
         try:
             return {w: simulate_open_loop(cfg, w, attrs) for w in omegas}, \

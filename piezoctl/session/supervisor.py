@@ -128,9 +128,12 @@ class _Session:
     out_dir: Path = Path()
 
 
-def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: float, dev=None,
-              ao_range_v=None) -> tuple[GuardLimits, PeriodicReference, float]:
+def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: float,
+              dev) -> tuple[GuardLimits, PeriodicReference, float]:
     """Every check that needs no hardware; returns the guard limits, the reference and u at its start.
+
+    ``dev`` (a :class:`~piezoctl.devices.base.SessionDevice`, not opened) gives the
+    latch to check (its ``name``) and the card's AO range.
 
     Raises
     ------
@@ -142,7 +145,7 @@ def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: floa
         raise LimitError(f"gain set {controller} is unstable at ΔT = {cfg.dt_s:g} s: spectral radius "
                          f"{gc.spectral_radius:.3f} (nominal model), {gc.spectral_radius_true_plant:.3f} "
                          "(stage's plant), limit < 1; refused before touching the device (see `piezoctl check`)")
-    name = getattr(dev, "name", None) or "sim"
+    name = dev.name
     fault = read_latch(cfg, name)
     if fault is not None:
         raise LimitError(f"a fault is latched for {describe(name, fault)}; inspect it, then `piezoctl reset "
@@ -151,7 +154,7 @@ def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: floa
         raise ConfigError(f"duration = {duration_s:g} s outside 0 s < duration <= 600 s")
     d = cfg.device
     limits = check_limits(d.envelope_v, d.safe_v, d.slew_v_per_s, d.ramp_v_per_s, cfg.dt_s,
-                          d.amplifier_input_v, ao_range_v or getattr(dev, "ao_range_v", None) or d.ao_range_v)
+                          d.amplifier_input_v, dev.ao_range_v)
     ref = PeriodicReference.from_config(cfg.reference, omega_rad_s)
     ref.check_travel(cfg.stage.travel_um, d.travel_margin_um)
     x0 = float(ref.sample(1, cfg.dt_s).x_d[0])
