@@ -320,3 +320,18 @@ def test_live_view_snapshot_is_computed_from_the_last_period(paper_cfg):
     lines = []
     LiveView(tty=False, echo=lines.append).update(rec, s)
     assert len(lines) == 1 and lines[0].startswith("live: tracking") and "missed outputs 7 of 500" in lines[0]
+
+
+def test_unpaced_hardware_is_refused_before_the_device(tmp_path):
+    from piezoctl.devices.base import Capabilities
+
+    class Card(_Named):
+        capabilities = Capabilities(paced=False, simulated=False)
+
+        def open(self):
+            raise AssertionError("opened")
+
+    cfg = cfg_for(tmp_path, pace=False)
+    with pytest.raises(LimitError, match="device.pace = false on comedi:/dev/comedi0"):
+        run_track(cfg, dump_config(cfg), "proposed", 30.0, 0.1, tmp_path / "x", device=Card(), echo=lambda *a: None)
+    assert not (tmp_path / "x").exists()

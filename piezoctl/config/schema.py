@@ -341,12 +341,13 @@ class DeviceConfig:
     read_timeout_s : float
         Longest a sensor read may take before the session aborts, s.
     overrun_budget : int
-        Overruns (a cycle not finished by the next tick) allowed after the
-        start-up grace before the session aborts; 0: none.
+        Superseded by the late-cycle policy (``max_stall_ms``,
+        ``max_consecutive_missed``, ``max_missed_fraction``); no longer read.
     grace_s : float
-        Start-up grace during which overruns are counted but not held against the budget, s.
+        Start-up grace during which late cycles are counted but not held against the policy, s.
     pace : bool
-        Pace the loop in real time; ``false`` (mock and sim only) runs as fast as it can.
+        Pace a device without a timed acquisition on the session's clock; ``false`` (simulated
+        devices only) runs it as fast as it can.  ``mock`` is paced by its own acquisition.
     latency_samples : int
         Mock only: samples between an AO write and the amplifier seeing it.
     realtime : bool

@@ -170,6 +170,9 @@ def _prepare(cfg: Config, controller: str, omega_rad_s: float, duration_s: float
     """Preflight, the controller (warmed: compiled before anything is armed) and the loop's plan."""
     limits, ref, u_start = preflight(cfg, controller, omega_rad_s, duration_s, dev)
     d, dt = cfg.device, cfg.dt_s
+    if not d.pace and not dev.capabilities.simulated:
+        raise LimitError(f"device.pace = false on {dev.name}: an unpaced loop would drive hardware at an unknown "
+                         "rate; allowed: true (false only for simulated devices)")
     if ctrl is None:  # the same gain-set resolver as simulate; the envelope is the PID's anti-windup limit
         ctrl = make_controller(gain_set(cfg, controller), cfg.model, dt, ref.period_s, hysteresis,
                                (limits.lo_v, limits.hi_v))
