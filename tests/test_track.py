@@ -335,3 +335,29 @@ def test_unpaced_hardware_is_refused_before_the_device(tmp_path):
     with pytest.raises(LimitError, match="device.pace = false on comedi:/dev/comedi0"):
         run_track(cfg, dump_config(cfg), "proposed", 30.0, 0.1, tmp_path / "x", device=Card(), echo=lambda *a: None)
     assert not (tmp_path / "x").exists()
+
+
+def test_rtcheck_verdict_by_the_hardware_policy(paper_cfg):
+    from piezoctl.session.rtcheck import summarize
+
+    n = 2000
+    lat = np.full(n, 2_000)
+    cyc = np.full(n, 20_000)
+    ok = summarize(paper_cfg, {"latency_ns": lat, "cycle_ns": cyc, "late_ns": lat + cyc, "granted": "g"})
+    assert ok.passed and ok.missed == 0 and ok.latency_us["p50"] == pytest.approx(2.0) and not ok.remedies
+    lat2 = lat.copy()
+    lat2[1500:1503] = 250_000  # three ticks woken 250 µs late: their work ends after the next tick
+    bad = summarize(paper_cfg, {"latency_ns": lat2, "cycle_ns": cyc, "late_ns": lat2 + cyc, "granted": "g"})
+    assert not bad.passed and bad.missed == 3 and bad.longest_run == 3 and "stall: sample 1500" in bad.broken
+    assert bad.latency_us["max"] == pytest.approx(250.0) and bad.ok_dt_us == 300.0
+    assert any("dt_s: 0.0003" in r for r in bad.remedies)
+    lenient = replace(paper_cfg, device=replace(paper_cfg.device, max_stall_ms=1.0, max_consecutive_missed=5,
+                                                max_missed_fraction=0.01))
+    assert summarize(lenient, {"latency_ns": lat2, "cycle_ns": cyc, "late_ns": lat2 + cyc, "granted": "g"}).passed
+
+
+def test_rtcheck_cli_exit_code_matches_its_verdict(tmp_path):
+    r = runner.invoke(app, ["rtcheck", "--duration", "0.1"])
+    assert r.exit_code in (0, 1), r.output
+    assert ("verdict: PASS" in r.output) == (r.exit_code == 0)
+    assert "wake-up latency over 1000 ticks: p50" in r.output and "p99.9" in r.output

@@ -141,7 +141,12 @@ def _pct(a: np.ndarray, qs) -> dict:
 
 def run_rtcheck(cfg, duration_s: float) -> RtCheck:
     """Measure this machine at ``cfg.dt_s`` for ``duration_s`` s and judge it by the hardware policy."""
-    raw = _in_child(cfg, duration_s)
+    return summarize(cfg, _in_child(cfg, duration_s))
+
+
+def summarize(cfg, raw: dict) -> RtCheck:
+    """Judge a timing run: ``raw`` has ``latency_ns``, ``cycle_ns``, ``late_ns`` (end of the tick's work
+    after its due time) per tick, and the ``granted`` line."""
     lat, cyc, late = (np.asarray(raw[k], dtype=np.int64) for k in ("latency_ns", "cycle_ns", "late_ns"))
     dt_ns = int(round(cfg.dt_s * 1e9))
     missed_mask = late > dt_ns
