@@ -361,3 +361,17 @@ def test_rtcheck_cli_exit_code_matches_its_verdict(tmp_path):
     assert r.exit_code in (0, 1), r.output
     assert ("verdict: PASS" in r.output) == (r.exit_code == 0)
     assert "wake-up latency over 1000 ticks: p50" in r.output and "p99.9" in r.output
+
+
+def test_an_older_piezoctl_latch_holds_every_device_until_reset(tmp_path):
+    import json
+
+    from piezoctl.session.latch import LEGACY
+
+    cfg = cfg_for(tmp_path)
+    (tmp_path / "fault.latch").write_text(json.dumps({"reason": "aborted: old", "run": "r", "time_utc": "t"}))
+    with pytest.raises(LimitError, match="latched for any device .*aborted: old"):
+        preflight(cfg, "proposed", 30.0, 0.1, _Named())
+    assert read_latch(cfg, "mock")["reason"] == "aborted: old"
+    assert list(reset_faults(cfg, "comedi:/dev/comedi0")) == [LEGACY]
+    assert read_latch(cfg, "mock") is None and not (tmp_path / "fault.latch").exists()

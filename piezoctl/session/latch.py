@@ -22,6 +22,9 @@ from piezoctl.errors import ConfigError
 FORMAT = "piezoctl-fault-latch"
 VERSION = 1
 _MAX_BYTES = 1 << 16
+#: The key of a latch written before latches were per device: it holds every device until reset.
+LEGACY = "any device (latched by an older piezoctl)"
+_LEGACY_KEYS = {"reason", "run", "time_utc"}
 
 
 def latch_path(cfg) -> Path:
@@ -59,14 +62,17 @@ def read_latches(cfg) -> dict[str, dict]:
         doc = json.loads(text)
     except ValueError:
         raise _foreign(p, "not JSON") from None
+    if isinstance(doc, dict) and set(doc) == _LEGACY_KEYS and all(isinstance(v, str) for v in doc.values()):
+        return {LEGACY: doc}  # written by piezoctl before latches were kept per device
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("latches"), dict):
         raise _foreign(p, f"no {FORMAT!r} format marker")
     return {str(k): v if isinstance(v, dict) else {"reason": str(v)} for k, v in doc["latches"].items()}
 
 
 def read_latch(cfg, device: str) -> dict | None:
-    """The fault latched for ``device``, or None."""
-    return read_latches(cfg).get(device)
+    """The fault latched for ``device`` (or an older piezoctl's latch, which holds every device), or None."""
+    latches = read_latches(cfg)
+    return latches.get(device) or latches.get(LEGACY)
 
 
 def _store(p: Path, latches: dict[str, dict]) -> None:
@@ -101,8 +107,8 @@ def reset_faults(cfg, device: str | None = None) -> dict[str, dict]:
     if device is None:
         cleared, kept = latches, {}
     else:
-        cleared = {device: latches[device]} if device in latches else {}
-        kept = {k: v for k, v in latches.items() if k != device}
+        cleared = {k: v for k, v in latches.items() if k in (device, LEGACY)}
+        kept = {k: v for k, v in latches.items() if k not in cleared}
     if cleared:
         _store(latch_path(cfg), kept)
     return cleared

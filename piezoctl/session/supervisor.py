@@ -50,7 +50,7 @@ from piezoctl.experiment.check import check_gain_set
 from piezoctl.io.stream import SharedRing, StreamWriter, TraceStream
 from piezoctl.reference import PeriodicReference
 from piezoctl.session.control import C_LAST_U, C_STOP, STOP_WRITER_FAILED, ControlBlock
-from piezoctl.session.latch import describe, latch_path, read_latch, write_latch
+from piezoctl.session.latch import LEGACY, describe, latch_path, read_latches, write_latch
 from piezoctl.session.loop import COLUMNS, STOP_SIGNALS, LoopOutcome, LoopPlan, SessionLoop, Stop, ramp_out
 from piezoctl.session.outcome import close_trace, final_status
 from piezoctl.session.policy import LatePolicy
@@ -145,11 +145,12 @@ def preflight(cfg: Config, controller: str, omega_rad_s: float, duration_s: floa
         raise LimitError(f"gain set {controller} is unstable at ΔT = {cfg.dt_s:g} s: spectral radius "
                          f"{gc.spectral_radius:.3f} (nominal model), {gc.spectral_radius_true_plant:.3f} "
                          "(stage's plant), limit < 1; refused before touching the device (see `piezoctl check`)")
-    name = dev.name
-    fault = read_latch(cfg, name)
-    if fault is not None:
-        raise LimitError(f"a fault is latched for {describe(name, fault)}; inspect it, then `piezoctl reset "
-                         f"--device {name}` or `piezoctl track --reset-fault` (latch file {latch_path(cfg)})")
+    name, latches = dev.name, read_latches(cfg)
+    held_by = name if name in latches else LEGACY if LEGACY in latches else None
+    if held_by is not None:
+        raise LimitError(f"a fault is latched for {describe(held_by, latches[held_by])}; inspect it, then "
+                         f"`piezoctl reset --device {name}` or `piezoctl track --reset-fault` "
+                         f"(latch file {latch_path(cfg)})")
     if not 0 < duration_s <= 600:
         raise ConfigError(f"duration = {duration_s:g} s outside 0 s < duration <= 600 s")
     d = cfg.device
