@@ -294,20 +294,22 @@ class MockDevice:
         """Take every sample and apply every output change due by ``now_ns``, in time order."""
         t0, dt = self.t_open_ns, self.dt_ns
         stage, fifo, pending = self.stage, self.fifo, self.pending
+        t_tick = t0 + self.next_i * dt
         while True:
-            t_tick = t0 + self.next_i * dt
-            t_ao = pending[0][0] if pending else t_tick + 1
-            if min(t_tick, t_ao) > now_ns:
-                break
-            if t_ao <= t_tick:
+            if pending and pending[0][0] <= t_tick:
+                if pending[0][0] > now_ns:
+                    break
                 t, u = pending.popleft()
                 stage.advance(t - t0)
                 stage.set_input(u)
                 continue
+            if t_tick > now_ns:
+                break
             stage.advance(t_tick - t0)
-            raw = (stage.xv[0] + stage.noise()) / self.scale + self.offset
+            raw = (stage.x + stage.noise()) / self.scale + self.offset
             fifo.append((self.next_i, from_phys(raw, self.ai_lo, self.ai_hi, self.ai_max)))
             self.next_i += 1
+            t_tick += dt
             if len(fifo) > FIFO_SAMPLES and self.overflow_at < 0:
                 self.overflow_at = self.next_i - 1
                 fifo.popleft()
@@ -332,10 +334,10 @@ class MockDevice:
         k = self.k_read
         self.k_read = k + 1
         clock = self.clock
-        self._advance_to(clock.now_ns())
-        if not self.fifo:
-            clock.sleep_until(self.t_open_ns + self.next_i * self.dt_ns)
-        fault = next((f for f in self.read_faults if f.fires(k)), None)
+        t_next = self.t_open_ns + self.next_i * self.dt_ns
+        if not self.fifo and t_next > clock.now_ns():
+            clock.sleep_until(t_next)  # the card has not taken the next sample yet
+        fault = next((f for f in self.read_faults if f.fires(k)), None) if self.read_faults else None
         if fault is not None and fault.kind == "stall":
             clock.stall(fault.seconds)
         self._advance_to(clock.now_ns())
@@ -378,7 +380,7 @@ class MockDevice:
         """
         k = self.k_write
         self.k_write = k + 1
-        if any(f.fires(k) for f in self.write_faults):
+        if self.write_faults and any(f.fires(k) for f in self.write_faults):
             self.failing_writes = next(f.count for f in self.write_faults if f.fires(k))
         if self.failing_writes > 0:
             self.failing_writes -= 1
@@ -389,8 +391,11 @@ class MockDevice:
         out = min(max(self.gain * v_in, self.amp_out[0]), self.amp_out[1])
         now = self.clock.now_ns()
         self._advance_to(now)
-        self.pending.append((now + self.latency_ns, out / self.gain))
-        self._advance_to(now)  # no latency: the change applies now
+        if self.latency_ns:
+            self.pending.append((now + self.latency_ns, out / self.gain))
+        else:  # the change applies now
+            self.stage.advance(now - self.t_open_ns)
+            self.stage.set_input(out / self.gain)
         return v
 
     def output_channel(self) -> MockOutput:

@@ -49,21 +49,21 @@ class TimedStage:
     ----------
     t_ns : int
         The stage's time since :meth:`reset`, ns.
-    xv : ndarray, shape (2,)
-        Position (sensor V) and velocity (sensor V/s).
+    x, v : float
+        Position (sensor V) and velocity (sensor V/s); ``xv`` gives both as an array.
     """
 
     def __init__(self, physics: StagePhysics, seed: int = 0):
         self.p = physics
         self.dt_ns = int(round(physics.dt_s * 1e9))
         phi = physics.kernel_params()  # Φ(ΔT), γ(ΔT) exactly as the simulation has them
-        self._cache = {self.dt_ns: (phi[0], phi[1], phi[2], phi[3], phi[4], phi[5])}
+        self._cache = {self.dt_ns: tuple(float(c) for c in phi[:6])}
         self.seed = int(seed)
         self.reset()
 
     def reset(self) -> None:
         """At rest at 0, demagnetised, time 0, input 0, noise reseeded."""
-        self.xv = np.zeros(2)
+        self.x = self.v = 0.0
         self.play = np.zeros(self.p.hysteresis.n)
         self.t_ns = 0
         self.g = 0.0
@@ -98,10 +98,15 @@ class TimedStage:
         t_s = self.t_ns * 1e-9
         w = p.b * self.g + p.drift_offset + p.drift_amplitude * math.sin(p.drift_omega_rad_s * t_s)
         p00, p01, p10, p11, g0, g1 = self._zoh(h_ns)
-        x, v = self.xv[0], self.xv[1]
-        self.xv[0] = p00 * x + p01 * v + g0 * w
-        self.xv[1] = p10 * x + p11 * v + g1 * w
+        x, v = self.x, self.v
+        self.x = p00 * x + p01 * v + g0 * w
+        self.v = p10 * x + p11 * v + g1 * w
         self.t_ns = t_ns
+
+    @property
+    def xv(self) -> np.ndarray:
+        """``[x, x']``, sensor V and V/s."""
+        return np.array([self.x, self.v])
 
     def set_input(self, u_v: float) -> None:
         """The amplifier input changes to ``u_v`` (V) now: the hysteresis moves, Γ[u] is held."""
