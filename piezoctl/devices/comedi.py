@@ -317,7 +317,18 @@ class ComediDevice:
         return self.ao.to_phys(code)
 
     def on_phase(self, phase: str) -> None:
-        """Nothing to do per phase."""
+        """At ``ramp_in``, restart the timed acquisition now (a fresh buffer, nothing stale in it).
+
+        Raises
+        ------
+        DeviceError
+            The card refused to restart it (the session then ramps out).
+        """
+        if phase == "ramp_in" and self._fd is not None:
+            self._check(self.c.comedi_cancel(self.handle, self.d.ai_subdevice), "comedi_cancel")
+            self._fd = None
+            if not self._try_timed_ai():
+                raise DeviceError(f"comedi:{self.path}: the timed acquisition could not be restarted")
 
     def output_channel(self) -> ComediOutput:
         """A fresh handle on the AO, for the supervisor process."""

@@ -253,7 +253,7 @@ class MockDevice:
 
     def _reset_state(self) -> None:
         self.stage.reset()
-        self.t_open_ns = self.clock.now_ns()
+        self.t_open_ns = self.t_acq_ns = self.clock.now_ns()  # the stage's origin; the acquisition's
         self.next_i = 0  # index of the next sample the card takes
         self.fifo: deque = deque()
         self.overflow_at = -1
@@ -271,7 +271,15 @@ class MockDevice:
         self.failing_writes = 0
 
     def on_phase(self, phase: str) -> None:
-        """The session enters ``phase``: fault indices count from here."""
+        """The session enters ``phase``: fault indices count from here.
+
+        At ``ramp_in`` the acquisition (re)starts now, as the session arms the
+        card's timed acquisition only when its loop is ready: nothing piles up
+        in the FIFO while the loop process sets itself up.
+        """
+        if phase == "ramp_in":
+            self.fifo.clear()
+            self.t_acq_ns, self.next_i, self.overflow_at = self.clock.now_ns(), 0, -1
         self.phase = phase
         self.k_read = self.k_write = 0
         self._arm()
@@ -294,7 +302,7 @@ class MockDevice:
         """Take every sample and apply every output change due by ``now_ns``, in time order."""
         t0, dt = self.t_open_ns, self.dt_ns
         stage, fifo, pending = self.stage, self.fifo, self.pending
-        t_tick = t0 + self.next_i * dt
+        t_tick = self.t_acq_ns + self.next_i * dt
         while True:
             if pending and pending[0][0] <= t_tick:
                 if pending[0][0] > now_ns:
@@ -321,7 +329,7 @@ class MockDevice:
 
     def sample_time_ns(self) -> int:
         """When the sample ``read_v`` returned last was taken, on :attr:`clock`, ns."""
-        return self.t_open_ns + self.last_i * self.dt_ns
+        return self.t_acq_ns + self.last_i * self.dt_ns
 
     def read_v(self) -> float:
         """The oldest sample not read yet, model V (1 V = 10 µm); blocks until one is taken.
@@ -334,7 +342,7 @@ class MockDevice:
         k = self.k_read
         self.k_read = k + 1
         clock = self.clock
-        t_next = self.t_open_ns + self.next_i * self.dt_ns
+        t_next = self.t_acq_ns + self.next_i * self.dt_ns
         if not self.fifo and t_next > clock.now_ns():
             clock.sleep_until(t_next)  # the card has not taken the next sample yet
         fault = next((f for f in self.read_faults if f.fires(k)), None) if self.read_faults else None

@@ -242,18 +242,18 @@ class SessionLoop:
 
     def _ramp_in(self) -> bool:
         """Safe voltage → the reference's start, then the settle hold; False if it aborted."""
-        self._set_phase(PHASE_RAMP_IN, "ramp_in")
         out, guard, plan = self.out, self.guard, self.plan
         pacer = Pacer(self.dt_s, self.clock, enabled=plan.pace and not self.paced)  # a paced device waits itself
-        self._t0 = pacer.start()
-        drained = 0
-        while self.paced and self.dev.backlog() > 1:  # samples taken before the session began
-            self.dev.read_v()
-            drained += 1
-        if drained:
-            out.notes.append(f"{drained} samples acquired before the start-up ramp were discarded")
         ramp, hold, j = guard.ramp(plan.u_start_v), plan.settle_n, 0
         try:
+            self._set_phase(PHASE_RAMP_IN, "ramp_in")  # a paced device (re)starts its acquisition here
+            self._t0 = pacer.start()
+            drained = 0
+            while self.paced and self.dev.backlog() > 1:  # samples taken before the session began
+                self.dev.read_v()
+                drained += 1
+            if drained:
+                out.notes.append(f"{drained} samples acquired before the start-up ramp were discarded")
             self._put(guard.last_v, "at start", 1)
             while not self._stopping():
                 j += 1
