@@ -315,11 +315,11 @@ def test_live_view_snapshot_is_computed_from_the_last_period(paper_cfg):
     assert sn.mae_um == pytest.approx(e.mean()) and sn.max_abs_e_um == pytest.approx(e.max())
     assert sn.u_lo_v == pytest.approx(last[:, col["u_out"]].min())
     assert sn.lateness_p99_ms == pytest.approx(np.percentile(last[:, col["lateness"]], 99) * 1e3)
-    assert (sn.phase, sn.missed, sn.missed_budget) == ("tracking", 7, 500)
+    assert (sn.phase, sn.missed, sn.missed_budget) == ("tracking", 7, int(policy.max_missed_fraction * 10_000))
     assert sn.elapsed_s == pytest.approx(0.3) and sn.remaining_s == pytest.approx(0.7)
     lines = []
     LiveView(tty=False, echo=lines.append).update(rec, s)
-    assert len(lines) == 1 and lines[0].startswith("live: tracking") and "missed outputs 7 of 500" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("live: tracking") and f"missed outputs 7 of {sn.missed_budget}" in lines[0]
 
 
 def test_unpaced_hardware_is_refused_before_the_device(tmp_path):

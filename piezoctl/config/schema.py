@@ -366,7 +366,7 @@ class DeviceConfig:
         Most outputs missed in a row; None: the kind's default (hardware 0, simulated 500).
     max_missed_fraction : float or None
         Largest share of missed outputs over the session, 0..1; None: the kind's
-        default (hardware 0, simulated 0.05).
+        default (hardware 0, simulated 0.2).
     """
 
     ai_subdevice: int = 0

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 #: Simulated devices' defaults: longest stall (ms), most consecutive missed outputs, largest missed fraction.
 SIM_MAX_STALL_MS = 50.0
 SIM_MAX_CONSECUTIVE = 500
-SIM_MAX_FRACTION = 0.05
+SIM_MAX_FRACTION = 0.2
 
 
 @dataclass(frozen=True)

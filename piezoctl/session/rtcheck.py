@@ -202,6 +202,11 @@ def remedies(res: RtCheck) -> list[str]:
                    "(echo off > /sys/devices/system/cpu/smt/control, or in the BIOS)")
     out.append(f"keep interrupts off CPU {cpu}: stop irqbalance and write a mask without it to "
                "/proc/irq/default_smp_affinity and /proc/irq/*/smp_affinity")
+    if "hypervisor" in _read("/proc/cpuinfo"):
+        idle = _read("/sys/devices/system/cpu/cpuidle/current_driver") or "unknown"
+        out.append(f"this is a virtual machine (cpuidle driver {idle}): a vCPU that sleeps between ticks halts "
+                   "and wakes late; run on bare metal, or boot the guest with idle=poll and pin its vCPUs on the "
+                   "host (on an idle guest the wake-ups were slower than on a busy one)")
     t = rt_throttle()
     if t is not None and t[0] >= 0 and res.cycle_us["p99"] * 1e3 > 0.9 * res.dt_us * 1e3:
         out.append(f"a cycle takes nearly ΔT: the RT throttle ({t[0]}/{t[1]} µs) would stop the loop for "
