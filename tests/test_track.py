@@ -319,7 +319,8 @@ def test_live_view_snapshot_is_computed_from_the_last_period(paper_cfg):
     assert sn.elapsed_s == pytest.approx(0.3) and sn.remaining_s == pytest.approx(0.7)
     lines = []
     LiveView(tty=False, echo=lines.append).update(rec, s)
-    assert len(lines) == 1 and lines[0].startswith("live: tracking") and f"missed outputs 7 of {sn.missed_budget}" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("live: tracking")
+    assert f"missed outputs 7 of {sn.missed_budget}" in lines[0]
 
 
 def test_unpaced_hardware_is_refused_before_the_device(tmp_path):
