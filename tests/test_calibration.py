@@ -153,7 +153,8 @@ def test_feedforward_field_in_yaml(tmp_path):
     assert "calibration.feedforward = 'nope.h5' refers to a missing file" in str(exc.value)
     assert "allowed: an existing file (relative to the config) or calibrated, off" in str(exc.value)
     f.write_text("calibration:\n  feedforward: 3\n")
-    with pytest.raises(ConfigError, match=r"c.yaml:2: calibration.feedforward = 3 expected calibrated, off or a file path, got a number"):
+    with pytest.raises(ConfigError, match=r"c.yaml:2: calibration.feedforward = 3 expected calibrated, off or a "
+                                          r"file path, got a number"):
         load_config(f)
 
 

@@ -209,13 +209,9 @@ def test_a_hostile_controller_never_gets_past_the_envelope_after_the_dac(tmp_pat
     assert writes.min() < envelope[0] + lsb and writes.max() > envelope[1] - lsb  # it was pushed to both limits
 
 
-ITEM_1 = pytest.mark.xfail(reason="issue 15 item 1 (h12): the start-up ramp is planned before it is written, "
-                                  "so the guard's last value runs ahead of the output", strict=False)
-
-
 @pytest.mark.parametrize("reference, device", [
-    pytest.param({"offset_um": 30.0, "trip_um": 60.0}, {}, marks=ITEM_1, id="offset-ref"),
-    pytest.param({}, {"safe_v": 5.0}, marks=ITEM_1, id="safe-5V"),
+    pytest.param({"offset_um": 30.0, "trip_um": 60.0}, {}, id="offset-ref"),  # issue 15 item 1: the start-up ramp
+    pytest.param({}, {"safe_v": 5.0}, id="safe-5V"),
     pytest.param({"offset_um": 10.0, "trip_um": 40.0}, {"envelope_v": (-1.0, 6.0), "safe_v": 2.0},
                  id="envelope-1-6"),
     pytest.param({}, {"envelope_v": (-1.0, 6.0)}, id="envelope-only"),

@@ -113,7 +113,7 @@ def test_standard_errors_cover_the_truth_on_noisy_data():
     fit = fit_model(estimate_frf(Recording(u, y, DT), (1.0, 2000.0)))
     got = [fit.model.den[1], fit.model.den[2], fit.model.num[0]]
     se = [fit.den_se[1], fit.den_se[2], fit.num_se[0]]
-    for g, s, truth in zip(got, se, (a1, a2, b)):
+    for g, s, truth in zip(got, se, (a1, a2, b), strict=False):
         assert 0 < s < 2e-3 * truth
         assert abs(g - truth) < 6 * s + 1e-4 * truth
 

@@ -171,7 +171,8 @@ def build_axes(cfg: Config, sweep: dict[str, tuple], base_dir: Path,
         A bad path, or a value the config's rules refuse.
     """
     tree = _run_tree(cfg)
-    axes, seen = [], {}
+    axes: list = []
+    seen: dict = {}
     for name, values in sweep.items():
         origin = (origins or {}).get(name, f"compare.sweep.{name}")
         path = resolve_path(name, tree, origin)
@@ -333,16 +334,19 @@ def plan_compare(cfg: Config, axes: list[Axis], feedforward, base_dir: Path) -> 
                               f"allowed: gains of {', '.join(controllers)}")
     tree = _run_tree(cfg)
     omegas = cfg.reference.omega_rad_s
-    specs, base_keys, table_configs, cache = [], {}, {}, {}
+    specs: list = []
+    base_keys: dict = {}
+    table_configs: dict = {}
+    cache: dict = {}
     swept = bool(axes)
     for c in controllers:
         mine = [a for a in axes if a.controller in (None, c)]
         for combo in itertools.product(*(a.values for a in mine)):
-            overrides = tuple((a.path, v) for a, v in zip(mine, combo))
+            overrides = tuple((a.path, v) for a, v in zip(mine, combo, strict=False))
             ident = json.dumps(overrides, default=str)
             if ident not in cache:
                 if overrides:
-                    shown = ", ".join(f"{a.name}={_show(v)}" for a, v in zip(mine, combo))
+                    shown = ", ".join(f"{a.name}={_show(v)}" for a, v in zip(mine, combo, strict=False))
                     point_cfg = validate_tree(with_overrides(tree, overrides), f"sweep point {shown}",
                                               base_dir)
                     point_cfg = replace(point_cfg, text="", source=cfg.source)
@@ -352,8 +356,8 @@ def plan_compare(cfg: Config, axes: list[Axis], feedforward, base_dir: Path) -> 
                 table_configs.setdefault(table_key, point_cfg)
                 cache[ident] = (point_cfg, _run_tree(point_cfg), table_key, ff)
             point_cfg, point_tree, table_key, ff = cache[ident]
-            point = tuple((a.name, v) for a, v in zip(mine, combo))
-            is_base = all(get_path(tree, a.path) == v for a, v in zip(mine, combo))
+            point = tuple((a.name, v) for a, v in zip(mine, combo, strict=False))
+            is_base = all(get_path(tree, a.path) == v for a, v in zip(mine, combo, strict=False))
             for w in omegas:
                 duration = point_cfg.reference.duration_s
                 key = run_key(c, w, duration, point_tree, ff)
@@ -364,7 +368,7 @@ def plan_compare(cfg: Config, axes: list[Axis], feedforward, base_dir: Path) -> 
                                      cfg.compare.saturation_frac))
                 if is_base:
                     base_keys[(c, float(w))] = key
-    unique = {}
+    unique: dict = {}
     for s in specs:
         unique.setdefault(s.key, s)
     if len(unique) < len(specs):  # values that validate to the same config

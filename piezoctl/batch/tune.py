@@ -16,6 +16,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import differential_evolution
@@ -67,16 +68,18 @@ class Objective:
 
     def gains(self, log_x: Iterable[float]) -> GainSet:
         """The gain set at log10 parameters ``log_x``."""
-        return dataclasses.replace(self.base, **{n: float(10.0 ** v) for n, v in zip(self.names, log_x)})
+        values: dict[str, Any] = {n: float(10.0 ** v) for n, v in zip(self.names, log_x, strict=True)}
+        return dataclasses.replace(self.base, **values)
 
     def evaluate(self, gains: GainSet) -> tuple[float, list[float], str]:
         """(objective µm, MAE per ω µm, reason it was penalised or '')."""
         cfg = dataclasses.replace(self.cfg, gains={**self.cfg.gains, gains.controller: gains})
         chk = check_gain_set(cfg, gains.controller)
         if not chk.ok:
-            return PENALTY_UM, [], f"unstable (spectral radius {max(chk.spectral_radius, chk.spectral_radius_true_plant):.4f})"
+            radius = max(chk.spectral_radius, chk.spectral_radius_true_plant)
+            return PENALTY_UM, [], f"unstable (spectral radius {radius:.4f})"
         lo, hi = cfg.stage.amplifier_input_v
-        maes = []
+        maes: list[float] = []
         for w in self.omegas:
             try:
                 m = run_tracking(cfg, gains.controller, w, self.table, self.duration_s).metrics
@@ -160,7 +163,8 @@ def tune(cfg: Config, controller: str, table: StaticHysteresis | None, *, budget
     popsize = max(5, min(15, budget // (10 * len(names)) or 5))
     per_gen = popsize * len(names)
     maxiter = max(1, budget // per_gen - 1)
-    start = np.array([math.log10(min(max(getattr(base, n), 10 ** b[0]), 10 ** b[1])) for n, b in zip(names, bounds)])
+    start = np.array([math.log10(min(max(getattr(base, n), 10 ** b[0]), 10 ** b[1]))
+                      for n, b in zip(names, bounds, strict=True)])
     # Evaluate the starting set here first: it compiles the kernels before a forked pool copies us.
     before_val, before_maes, _ = objective.evaluate(base)
     res = differential_evolution(objective, bounds, maxiter=maxiter, popsize=popsize, seed=seed, x0=start,

@@ -10,6 +10,7 @@ from piezoctl.cli import (  # noqa: F401  (register commands)
     identify,
     recover,
     report,
+    rtcheck,
     schema,
     simulate,
     track,

@@ -73,11 +73,8 @@ class DeviceConfig:
         See ``stuck_samples``, V.
     read_timeout_s : float
         Longest a sensor read may take before the session aborts, s.
-    overrun_budget : int
-        Overruns (a cycle not finished by the next tick) allowed after the
-        start-up grace before the session aborts; 0: none.
     grace_s : float
-        Start-up grace during which overruns are counted but not held against the budget, s.
+        Start-up grace during which late cycles are counted but not held against the policy, s.
     pace : bool
         Pace the loop in real time; ``false`` (mock and sim only) runs as fast as it can.
     latency_samples : int
@@ -89,15 +86,16 @@ class DeviceConfig:
     cpu : int
         CPU the loop is pinned to; −1: the last CPU allowed.
     fault_latch : str
-        File holding a latched fault; empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
+        File holding the latched faults (one per device); empty: ``$PIEZOCTL_STATE_DIR/fault.latch``,
         else ``~/.local/state/piezoctl/fault.latch``.
     max_stall_ms : float or None
-        Longest stall of the loop (no sample for this long) before the session aborts, ms;
-        null: the device kind's default.
+        Longest a sample may wait before the loop picks it up, ms; null: the
+        device kind's default (hardware one ΔT, simulated 50 ms).
     max_consecutive_missed : int or None
-        Missed deadlines in a row before the session aborts; null: the device kind's default.
+        Most outputs missed in a row; null: the kind's default (hardware 0, simulated 500).
     max_missed_fraction : float or None
-        Largest fraction of missed deadlines over the session, 0..1; null: the device kind's default.
+        Largest share of missed outputs over the session, 0..1; null: the kind's
+        default (hardware 0, simulated 0.2).
     """
 
     __pydantic_config__ = STRICT
@@ -130,7 +128,6 @@ class DeviceConfig:
     stuck_samples: Annotated[int, integer(ge=2, le=10**9)] = 500
     stuck_du_v: Annotated[float, number(gt=0.0, le=VOLTS_MAX)] = 0.5
     read_timeout_s: Annotated[float, number(gt=0.0, le=60.0)] = 0.01
-    overrun_budget: Annotated[int, integer(ge=0, le=10**9)] = 0
     grace_s: Annotated[float, number(ge=0.0, le=60.0)] = 0.05
     pace: Boolean = True
     latency_samples: Annotated[int, integer(ge=0, le=100)] = 1

@@ -21,8 +21,10 @@ comedi device is opened (or its conversions asked for).
 Pacing: :meth:`ComediDevice.open` asks the AI subdevice for a timed
 acquisition (a comedi command, one scan per ΔT, never stopping); when the
 driver accepts it, ``read_v`` blocks on the card's FIFO and wakes once a
-sample (``paced = True``).  Otherwise reads are single instructions and the
-session paces itself on a monotonic clock.
+sample (``capabilities.paced``): a late loop finds the samples it missed in
+the buffer (:meth:`ComediDevice.backlog`, ``comedi_get_buffer_contents``),
+each timed ``t_start + i ΔT`` on the host's monotonic clock.  Otherwise
+reads are single instructions and the session paces itself on that clock.
 """
 
 from __future__ import annotations
@@ -31,8 +33,10 @@ import os
 import select
 import struct
 import sys
+from typing import Any
 
-from piezoctl.devices.base import DeviceError, DeviceLimits, register
+from piezoctl.devices.base import Capabilities, DeviceError, DeviceLimits, register
+from piezoctl.devices.clock import MonotonicClock
 from piezoctl.devices.guard import DacCodes
 from piezoctl.units import UM_PER_V
 
@@ -49,7 +53,7 @@ def import_comedi():
         comedilib's Python binding is not installed.
     """
     try:
-        from comedi import comedi as c  # type: ignore[import-not-found]
+        from comedi import comedi as c
         return c
     except ImportError:
         pass
@@ -57,7 +61,7 @@ def import_comedi():
         sys.path.append(SYSTEM_DIST_PACKAGES)
         sys.modules.pop("comedi", None)
         try:
-            from comedi import comedi as c  # type: ignore[import-not-found]
+            from comedi import comedi as c
             return c
         except ImportError:
             pass
@@ -128,19 +132,21 @@ class ComediDevice:
         Device file, default ``/dev/comedi0``.
     """
 
-    paced = False
-
     def __init__(self, cfg, path: str = ""):
         self.cfg = cfg
         self.d = cfg.device
         self.path = path or "/dev/comedi0"
         self.dt_s = cfg.dt_s
-        self.identity = f"comedi:{self.path}"
+        self.name = self.identity = f"comedi:{self.path}"
+        self.clock = MonotonicClock()
+        self.paced = False
+        self._i = -1
+        self._t_start = self._t_read = 0
         self.ao_range_v = tuple(self.d.ao_range_v)
         self.ao_codes = DacCodes.of_bits(self.ao_range_v[0], self.ao_range_v[1], self.d.ao_bits)  # the card's once open
         self.limits = DeviceLimits(*self.d.envelope_v, *self.d.ai_range_v)
-        self.c = None
-        self.handle = None
+        self.c: Any = None
+        self.handle: Any = None
         self.scale = self.d.sensor_um_per_v / UM_PER_V
         self._fd = None
 
@@ -218,6 +224,7 @@ class ComediDevice:
         except (AttributeError, TypeError):
             return False
         self._chans = chans  # keep the chanlist alive while the command runs
+        self._t_start, self._i = self.clock.now_ns(), -1
         self._fd = c.comedi_fileno(h)
         flags = self._check(c.comedi_get_subdevice_flags(h, d.ai_subdevice), "comedi_get_subdevice_flags")
         self._fmt = "<I" if flags & c.SDF_LSAMPL else "<H"
@@ -242,7 +249,7 @@ class ComediDevice:
             self._setup_ao()
             self.ai = self._channel(d.ai_subdevice, d.ai_channel, d.ai_range, self.c.COMEDI_SUBD_AI,
                                     d.ai_range_v, "AI")
-            self.limits = DeviceLimits(*d.envelope_v, self._cal(self.ai.to_phys(0)),
+            self.limits = DeviceLimits(d.envelope_v[0], d.envelope_v[1], self._cal(self.ai.to_phys(0)),
                                        self._cal(self.ai.to_phys(self.ai.maxdata)))
             self.ao_range_v = (self.ao.lo_v, self.ao.hi_v)
             self.ao_codes = DacCodes(self.ao.lo_v, self.ao.hi_v, self.ao.maxdata)
@@ -261,6 +268,25 @@ class ComediDevice:
     def _cal(self, raw_v: float) -> float:
         return (raw_v - self.d.sensor_offset_v) * self.scale
 
+    @property
+    def capabilities(self) -> Capabilities:
+        """Paced when the card accepted the timed acquisition (known after :meth:`open`)."""
+        return Capabilities(paced=self.paced, latency_samples=0, simulated=False)
+
+    def backlog(self) -> int:
+        """Samples in the acquisition buffer not read yet (0 without a timed acquisition)."""
+        if self._fd is None:
+            return 0
+        n = self._check(self.c.comedi_get_buffer_contents(self.handle, self.d.ai_subdevice),
+                        "comedi_get_buffer_contents")
+        return int(n) // self._size
+
+    def sample_time_ns(self) -> int:
+        """When the last sample read was taken: ``t_start + i ΔT`` (timed), else the read's time, ns."""
+        if self._fd is None:
+            return self._t_read
+        return self._t_start + self._i * int(round(self.dt_s * 1e9))
+
     def read_v(self) -> float:
         """The sensor now (timed: the next sample of the acquisition), model V."""
         if self._fd is not None:
@@ -274,7 +300,9 @@ class ComediDevice:
             if len(raw) != self._size:
                 raise DeviceError(f"comedi:{self.path}: AI read returned {len(raw)} bytes, not {self._size}")
             code = struct.unpack(self._fmt, raw)[0]
+            self._i += 1
         else:
+            self._t_read = self.clock.now_ns()
             d = self.d
             res = self.c.comedi_data_read(self.handle, d.ai_subdevice, d.ai_channel, d.ai_range, self.aref)
             ret, code = (res[0], res[1]) if isinstance(res, (list, tuple)) else (res, None)
@@ -292,7 +320,18 @@ class ComediDevice:
         return self.ao.to_phys(code)
 
     def on_phase(self, phase: str) -> None:
-        """Nothing to do per phase."""
+        """At ``ramp_in``, restart the timed acquisition now (a fresh buffer, nothing stale in it).
+
+        Raises
+        ------
+        DeviceError
+            The card refused to restart it (the session then ramps out).
+        """
+        if phase == "ramp_in" and self._fd is not None:
+            self._check(self.c.comedi_cancel(self.handle, self.d.ai_subdevice), "comedi_cancel")
+            self._fd = None
+            if not self._try_timed_ai():
+                raise DeviceError(f"comedi:{self.path}: the timed acquisition could not be restarted")
 
     def output_channel(self) -> ComediOutput:
         """A fresh handle on the AO, for the supervisor process."""

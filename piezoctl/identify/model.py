@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from piezoctl.errors import DataError
 from piezoctl.jit import njit
 from piezoctl.models.plant import zoh_block

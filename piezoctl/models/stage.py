@@ -135,7 +135,7 @@ def build_stage_physics(cfg: StageConfig, dt_s: float, *, drift: bool = True, no
         noise_v=cfg.noise_v if noise else 0.0,
         adc=Converter(*cfg.adc_range_v, cfg.adc_bits),
         dac=Converter(*cfg.dac_range_v, cfg.dac_bits),
-        amplifier_input_v=tuple(cfg.amplifier_input_v),
+        amplifier_input_v=(cfg.amplifier_input_v[0], cfg.amplifier_input_v[1]),
     )
 
 

@@ -17,6 +17,7 @@ import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -77,7 +78,7 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
     _plan_identification(rf, plan)
     loops: dict = {}
     if rf.hysteresis is not None or rf.runs:
-        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device, cfg_problem)
+        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device_simulated, cfg_problem)
         notes.append(note)
     shown = set(omegas) | set(loops)
     if rf.hysteresis is not None:
@@ -112,7 +113,7 @@ def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: dict, plan
     assert h is not None
     cal = calibration_open_loop(h)
     extra = []
-    if cfg is not None and rf.device.startswith("sim"):
+    if cfg is not None and rf.device_simulated:
         from piezoctl.report.openloop import simulate_open_loop
 
         extra = [simulate_open_loop(cfg, 0.5 * h.omega_rad_s, h.attrs)]
@@ -141,11 +142,11 @@ def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
             "Tracking runs", f"tracking-{r.controller}-w{_slug(r.omega_rad_s)}",
             f"{display_name(r.controller)} at {r.omega_rad_s:g} rad/s: reference and output, tracking error "
             f"(min..max and mean |e| per period over the run), control input{parts}; left the whole run, right "
-            "its last period (Fig 6, 10-12).", lambda r=r: ft.tracking_figure(r, reuse=True)))
+            "its last period (Fig 6, 10-12).", partial(ft.tracking_figure, r, reuse=True)))
         if set(ft.TIMING_DATASETS) & names:
             plan.append(PlannedFigure("Tracking runs", f"timing-{r.controller}-w{_slug(r.omega_rad_s)}",
                                       f"Real-time timing of {r.name}: lateness and compute time per sample.",
-                                      lambda r=r: ft.timing_figure(r)))
+                                      partial(ft.timing_figure, r)))
 
 
 def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> None:
@@ -157,7 +158,7 @@ def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> Non
             plan.append(PlannedFigure(
                 "Comparisons", f"compare-w{_slug(w)}",
                 f"The controllers at {w:g} rad/s: outputs and errors overlaid, zoomed at a peak (Fig 7-8, 13-15).",
-                lambda rs=rs: ft.comparison_figure(rs)))
+                partial(ft.comparison_figure, rs)))
     for w, rs in sorted(by_w.items()):
         closed = next((r for r in rs if r.controller == "proposed"), None)
         if closed is None:
@@ -166,7 +167,7 @@ def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> Non
         plan.append(PlannedFigure(
             "Hysteresis compensation", f"loops-w{_slug(w)}",
             f"Hysteresis loops at {w:g} rad/s, open loop and closed loop with {display_name(closed.controller)} "
-            "(Fig 16-18).", lambda ol=ol, closed=closed: ft.loops_figure(ol, closed)))
+            "(Fig 16-18).", partial(ft.loops_figure, ol, closed)))
 
 
 def _dataset_names(run) -> set:

@@ -92,7 +92,7 @@ def styled(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        with matplotlib.rc_context(STYLE):
+        with matplotlib.rc_context(STYLE):  # type: ignore[arg-type]  # rcParams keys are a Literal
             return func(*args, **kwargs)
 
     return wrapper
