@@ -173,9 +173,10 @@ def test_start_up_ramp_keeps_the_slew_limit_and_the_ramp_rate(tmp_path, device):
     assert writes[0] == pytest.approx(safe, abs=AO_LSB)
     ramp = data["ramp_in_u"]
     u_start = 30.0 / 10.0 / cfg.model.static_gain
-    n_ramp = int(np.ceil(abs(u_start - safe) / RAMP_STEP))
+    step = np.floor(RAMP_STEP / AO_LSB) * AO_LSB  # the guard ramps in whole DAC codes (issue 15.3)
+    n_ramp = int(np.ceil(abs(u_start - safe) / step))
     assert np.abs(np.diff(ramp)).max() <= RAMP_STEP + 1e-12  # the ramp rate, not the slew limit
-    assert ramp[n_ramp] == pytest.approx(u_start) and np.all(ramp[n_ramp:] == ramp[n_ramp])
+    assert ramp[n_ramp] == pytest.approx(u_start, abs=AO_LSB) and np.all(ramp[n_ramp:] == ramp[n_ramp])
     assert np.abs(np.diff(writes)).max() <= SLEW_STEP + AO_LSB
     assert_safe_ramp(writes, safe)
 
