@@ -317,3 +317,26 @@ def test_large_files_are_built_on_disk_after_a_free_space_check(tmp_path, monkey
     r = invoke("simulate", *SHORT, "--out", tmp_path / "runs" / "full")
     one_line_error(r, str(tmp_path / "runs" / "full" / "traces.h5"), "MB free")
     assert list((tmp_path / "runs").iterdir()) == []
+
+
+def test_track_refuses_a_disk_without_room_for_its_samples(tmp_path, monkeypatch):
+    """Issue 15 item 8: a full disk made `track` segfault inside HDF5; now it is refused before writing."""
+    import collections
+
+    import piezoctl.session.supervisor as supervisor
+
+    usage = collections.namedtuple("usage", "total used free")
+    seen = []
+
+    def tiny(path):
+        seen.append(Path(path))
+        return usage(10**6, 10**6 - 1000, 1000)  # 1 kB free
+
+    monkeypatch.setattr(supervisor.shutil, "disk_usage", tiny)
+    out = tmp_path / "session"
+    r = invoke("track", PAPER, "--device", "mock", "-c", "proposed", "-w", "30", "-d", "0.05", "-q", "--out", out)
+    assert r.exit_code == 1, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and f"cannot write {out}" in lines[0] and "MB free; nothing was written" in lines[0]
+    assert "Traceback" not in r.output
+    assert not out.exists() and seen == [tmp_path]  # probed at the nearest existing folder, created nothing

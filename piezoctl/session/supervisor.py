@@ -31,6 +31,7 @@ import ctypes
 import json
 import math
 import os
+import shutil
 import signal
 import time
 from dataclasses import dataclass, field
@@ -45,7 +46,7 @@ from piezoctl.controllers.composite import make_controller
 from piezoctl.devices.base import DeviceError, open_device
 from piezoctl.devices.clock import MonotonicClock, VirtualClock
 from piezoctl.devices.guard import GuardLimits, OutputGuard, check_limits
-from piezoctl.errors import ConfigError, DataError, LimitError
+from piezoctl.errors import ConfigError, DataError, LimitError, StorageError
 from piezoctl.experiment.check import check_gain_set
 from piezoctl.io.atomic import atomic_write, check_new_dir, make_dirs
 from piezoctl.io.stream import SharedRing, StreamWriter, TraceStream
@@ -190,10 +191,28 @@ def _prepare(cfg: Config, controller: str, omega_rad_s: float, duration_s: float
     return _Session(cfg, dev, limits, ref, u_start, ctrl, plan, controller, float(omega_rad_s), feedforward)
 
 
-def _new_folder(out_dir: Path) -> Path:
-    """Create ``--out`` (new or empty); a file in the way or a read-only disk is one line."""
+#: Room kept free beyond a session's own estimate, bytes.
+_DISK_HEADROOM_BYTES = 16 << 20
+
+
+def _new_folder(out_dir: Path, samples: int) -> Path:
+    """Create ``--out`` (new or empty); a file in the way, a read-only disk or too little room is one line.
+
+    The session's journal and its traces.h5 each hold every sample of every column
+    (8 bytes each); a disk without room for both is refused before anything is
+    written, since HDF5 cannot fail cleanly once its disk is full.
+    """
     out_dir = Path(out_dir)
     check_new_dir(out_dir)
+    need = 2 * samples * len(COLUMNS) * 8 + _DISK_HEADROOM_BYTES
+    probe = next((p for p in (out_dir, *out_dir.parents) if p.exists()), Path("."))
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        free = need  # cannot tell: let the writes themselves report
+    if free < need:
+        raise StorageError(f"cannot write {out_dir}: this session needs up to {need / 1e6:.0f} MB and its disk has "
+                           f"{free / 1e6:.0f} MB free; nothing was written")
     make_dirs(out_dir)
     return out_dir
 
@@ -431,7 +450,7 @@ def run_track(cfg: Config, config_yaml: str, controller: str, omega_rad_s: float
     dev = open_device(device, cfg) if isinstance(device, str) else device
     s = _prepare(cfg, controller, omega_rad_s, duration_s, dev, hysteresis, ctrl, feedforward_origin)
     dev.open()  # DeviceError: one line, nothing written yet; kernels are compiled here
-    s.out_dir = _new_folder(out_dir)
+    s.out_dir = _new_folder(out_dir, s.plan.x_d.size)
     atomic_write(s.out_dir / "config.yaml", config_yaml)
     rec = _Recorder(s, config_yaml)
     pid, r_fd = _fork_loop(s, rec)
