@@ -39,7 +39,6 @@ after the loop's process died, and tests can read what left the card.
 from __future__ import annotations
 
 import math
-import mmap
 import os
 from collections import deque
 from dataclasses import dataclass
@@ -52,6 +51,7 @@ from piezoctl.devices.guard import DacCodes
 from piezoctl.devices.timed_stage import TimedStage
 from piezoctl.errors import ConfigError
 from piezoctl.models.stage import build_stage_physics
+from piezoctl.shm import shared_floats
 from piezoctl.units import UM_PER_V
 
 #: Environment variable naming a file for the mock's shared output register and log.
@@ -149,18 +149,7 @@ class MockHardware:
     """
 
     def __init__(self, path: str | None = None):
-        size = (_HEADER + LOG_CAPACITY) * 8
-        if path:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                if os.fstat(fd).st_size < size:
-                    os.ftruncate(fd, size)
-                self._mm = mmap.mmap(fd, size, mmap.MAP_SHARED)
-            finally:
-                os.close(fd)
-        else:
-            self._mm = mmap.mmap(-1, size, mmap.MAP_SHARED)
-        buf = np.frombuffer(self._mm, dtype=np.float64)
+        self._mm, buf = shared_floats(_HEADER + LOG_CAPACITY, path)
         self.header, self.log = buf[:_HEADER], buf[_HEADER:]
 
     def record(self, v: float, code: int) -> None:

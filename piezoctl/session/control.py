@@ -10,10 +10,9 @@ heartbeat instead of sleeping.
 
 from __future__ import annotations
 
-import mmap
 import os
 
-import numpy as np
+from piezoctl.shm import shared_floats
 
 #: Slots (float64).
 C_BEAT, C_PHASE, C_LAST_U, C_STOP, C_MISSED, C_OVERRUNS, C_SAMPLES, C_PID = range(8)
@@ -37,18 +36,7 @@ class ControlBlock:
 
     def __init__(self, path: str | None = None):
         path = path if path is not None else os.environ.get(CONTROL_ENV) or None
-        size = 8 * N_SLOTS
-        if path:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                if os.fstat(fd).st_size < size:
-                    os.ftruncate(fd, size)
-                self._mm = mmap.mmap(fd, size, mmap.MAP_SHARED)
-            finally:
-                os.close(fd)
-        else:
-            self._mm = mmap.mmap(-1, size, mmap.MAP_SHARED)
-        self.slots = np.frombuffer(self._mm, dtype=np.float64)
+        self._mm, self.slots = shared_floats(N_SLOTS, path)
 
     def reset(self) -> None:
         """All zero, no output known."""
