@@ -339,4 +339,4 @@ def test_track_refuses_a_disk_without_room_for_its_samples(tmp_path, monkeypatch
     lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and f"cannot write {out}" in lines[0] and "MB free; nothing was written" in lines[0]
     assert "Traceback" not in r.output
-    assert not out.exists() and seen == [tmp_path]  # probed at the nearest existing folder, created nothing
+    assert not out.exists() and seen == [out]  # measured on the session's own folder, then removed

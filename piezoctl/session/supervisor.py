@@ -204,16 +204,18 @@ def _new_folder(out_dir: Path, samples: int) -> Path:
     """
     out_dir = Path(out_dir)
     check_new_dir(out_dir)
+    existed = out_dir.exists()
+    make_dirs(out_dir)  # a read-only disk says so here, before the room is measured
     need = 2 * samples * len(COLUMNS) * 8 + _DISK_HEADROOM_BYTES
-    probe = next((p for p in (out_dir, *out_dir.parents) if p.exists()), Path("."))
     try:
-        free = shutil.disk_usage(probe).free
+        free = shutil.disk_usage(out_dir).free
     except OSError:
         free = need  # cannot tell: let the writes themselves report
     if free < need:
+        if not existed:
+            out_dir.rmdir()  # still empty: nothing of this session is left behind
         raise StorageError(f"cannot write {out_dir}: this session needs up to {need / 1e6:.0f} MB and its disk has "
                            f"{free / 1e6:.0f} MB free; nothing was written")
-    make_dirs(out_dir)
     return out_dir
 
 
