@@ -25,7 +25,7 @@ from piezoctl.session.control import C_SAMPLES, PHASE_DONE, PHASE_LOOP, ControlB
 
 SLEW_STEP = 1.0  # default slew 1e4 V/s × ΔT 1e-4 s, V
 RNG = np.random.default_rng(20261215)
-#: Deadlock guard only (never a timing assertion): how long a wait may poll, s.
+#: Deadlock guard of the subprocess calls only (never a timing assertion), s.
 HANG_S = 300.0
 
 
@@ -43,18 +43,33 @@ def start(tmp_path, duration=60):
     return p, int(m.group(1)), ControlBlock(str(tmp_path / "ctl"))
 
 
-def wait_for(cond, what: str) -> None:
-    """Poll ``cond`` (a shared-memory read) until it holds; fail only on a hang."""
-    end = time.monotonic() + HANG_S
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (an orphan is reaped by init once it exits)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def wait_for(cond, what: str, alive) -> None:
+    """Poll ``cond`` (a shared-memory read) while ``alive()`` says the process that must make it true runs.
+
+    No clock: the wait ends when the condition holds, or fails when that process
+    has ended without making it hold (a session ends by itself after its duration).
+    """
     while not cond():
-        assert time.monotonic() < end, f"hung waiting for {what}"
+        if not alive():
+            assert cond(), f"the process ended before {what}"
+            return
         time.sleep(0.002)
 
 
-def wait_loop_samples(ctl: ControlBlock) -> int:
+def wait_loop_samples(p, ctl: ControlBlock) -> int:
     """Wait until the loop has committed a seeded-random number of samples (in the loop phase)."""
     target = int(RNG.integers(500, 20_000))
-    wait_for(lambda: ctl.phase == PHASE_LOOP and ctl.slots[C_SAMPLES] >= target, f"loop sample {target}")
+    wait_for(lambda: ctl.phase == PHASE_LOOP and ctl.slots[C_SAMPLES] >= target, f"loop sample {target}",
+             alive=lambda: p.poll() is None)
     return target
 
 
@@ -70,7 +85,7 @@ def check_ramp(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
 def test_signal_ramps_safe_and_marks_interrupted(tmp_path, sig):
     p, child, ctl = start(tmp_path)
-    target = wait_loop_samples(ctl)
+    target = wait_loop_samples(p, ctl)
     p.send_signal(sig)
     out, err = p.communicate(timeout=HANG_S)
     assert p.returncode == 128 + sig, out + err
@@ -87,7 +102,7 @@ def test_signal_ramps_safe_and_marks_interrupted(tmp_path, sig):
 
 def test_kill_9_of_the_loop_child_parent_drives_safe(tmp_path):
     p, child, ctl = start(tmp_path)
-    wait_loop_samples(ctl)
+    wait_loop_samples(p, ctl)
     os.kill(child, signal.SIGKILL)
     out, err = p.communicate(timeout=HANG_S)
     assert p.returncode == 1, out + err
@@ -103,9 +118,9 @@ def test_kill_9_of_the_supervisor_the_loop_still_ramps_safe(tmp_path):
     journal's property (issue 15 item 7, the kill -9 battery in tests/test_faults*).
     """
     p, child, ctl = start(tmp_path)
-    wait_loop_samples(ctl)
+    wait_loop_samples(p, ctl)
     p.kill()
     p.wait(timeout=HANG_S)
-    wait_for(lambda: ctl.phase == PHASE_DONE, "the loop's shutdown ramp (PDEATHSIG)")
+    wait_for(lambda: ctl.phase == PHASE_DONE, "the loop's shutdown ramp (PDEATHSIG)", alive=lambda: pid_alive(child))
     check_ramp(tmp_path)
     assert read_status(tmp_path / "run" / "traces.h5") == "running"
