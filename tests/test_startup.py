@@ -18,10 +18,10 @@ ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("scipy.signal", "scipy.ndimage", "scipy.stats", "scipy.linalg", "matplotlib", "numba")
 
 
-def _modules_after(code: str) -> dict:
+def _modules_after(code: str, **env_extra: str) -> dict:
     """Which of HEAVY a fresh interpreter has imported after running ``code``."""
     probe = code + f"\nimport sys, json\nprint(json.dumps({{m: m in sys.modules for m in {HEAVY!r}}}))"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **env_extra}
     out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -39,10 +39,10 @@ def test_check_runs_without_numba_scipy_or_matplotlib():
     assert not any(loaded.values()), {m for m, v in loaded.items() if v}
 
 
-def test_a_simulation_needs_no_scipy_signal_nor_matplotlib(tmp_path):
+def test_a_simulation_through_the_jit_needs_no_scipy_signal_nor_matplotlib(tmp_path):
     code = ("from piezoctl.config import Config, default_gains\nfrom piezoctl.sim.tracking import run_tracking\n"
             "run_tracking(Config(gains=default_gains()), 'proposed', 30.0, None, duration_s=0.05)")
-    loaded = _modules_after(code)
+    loaded = _modules_after(code, PIEZOCTL_AOT="0")  # the compiled copy's case: tests/test_aot.py
     assert loaded["numba"]
     assert not (loaded["scipy.signal"] or loaded["scipy.ndimage"] or loaded["matplotlib"])
 
@@ -106,13 +106,16 @@ def test_kernels_become_numba_dispatchers_in_every_module_that_named_them():
     import piezoctl.sim.loop as loop
     from piezoctl.controllers import law
     from piezoctl.jit import LazyKernel
-    from piezoctl.sim.warmup import kernels_loaded, warm
+    from piezoctl.sim.warmup import kernels_loaded, prepare, warm
 
-    warm()
-    assert kernels_loaded()
-    for value in (loop.closed_loop, loop.composite_step, law.composite_step, law.delayed):
+    warm(ahead=False)
+    for value in (loop.composite_step, law.composite_step, law.delayed):
         assert not isinstance(value, LazyKernel)
         assert hasattr(value, "signatures")  # a numba dispatcher
+    # the entry kernel stays lazy (so it can load its compiled copy), its JIT made and cached
+    assert isinstance(loop.closed_loop, LazyKernel) and loop.closed_loop.jit.signatures
+    prepare()
+    assert kernels_loaded()
 
 
 def test_small_compares_run_inline_large_sweeps_and_explicit_pools_do_not():

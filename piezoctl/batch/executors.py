@@ -201,15 +201,16 @@ def _watch_parent(parent_pid: int) -> None:
 def _init_worker(parent_pid: int, warm: bool) -> None:
     """Once per worker, before its first task: the parent watch, then the kernels loaded.
 
-    A forked worker whose parent loaded the kernels has them already; otherwise
-    it loads them from numba's cache here, once, in parallel with the others.
+    A forked worker whose parent loaded the fused loop has it already; otherwise
+    it loads it here (its compiled copy, else numba's cache), once, in parallel
+    with the others.
     """
     _watch_parent(parent_pid)
     if warm:
         from piezoctl.sim import warmup
 
         if not warmup.kernels_loaded():
-            warmup.warm()
+            warmup.prepare()
 
 
 class ProcessExecutor:

@@ -182,7 +182,11 @@ def stage_apply(p, xv, play, weights, thresholds, u_cmd, t):
     return u
 
 
-@njit(cache=True)
+#: The open-loop drive's signature, for its ahead-of-time compiled copy (:mod:`piezoctl.jit.aot`).
+RUN_OPEN_LOOP_SIGNATURE = "void(" + ", ".join(["f8[::1]"] * 7) + ", f8, f8[::1], f8[::1])"
+
+
+@njit(cache=True, aot=RUN_OPEN_LOOP_SIGNATURE)
 def run_open_loop(p, weights, thresholds, xv, play, u_cmd, noise, t0, y_out, u_out):
     """Drive the stage open loop with a command sequence.
 

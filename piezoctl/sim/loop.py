@@ -25,7 +25,11 @@ from piezoctl.models.stage import P_DT, stage_apply, stage_measure
 DIVERGED_V = 1.0e3
 
 
-@njit(cache=True)
+#: The fused loop's signature, for its ahead-of-time compiled copy (:mod:`piezoctl.jit.aot`).
+CLOSED_LOOP_SIGNATURE = "i8(i8, " + ", ".join(["f8[::1]"] * 17) + ", f8[:, ::1], f8[::1])"
+
+
+@njit(cache=True, aot=CLOSED_LOOP_SIGNATURE)
 def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
                 cp, cs, mem, table, xd, dxd, ddxd, phase,
                 x_out, u_out, ua_out, parts_out, xt_out):

@@ -1,11 +1,17 @@
-"""Warm numba's on-disk cache: load, or compile once, every kernel a simulation runs.
+"""Warm the kernels: build the fused loop ahead of time, fill numba's cache, or load them.
 
-The kernels are compiled with ``cache=True``, so the first process after an
-install (or after a kernel's source changed) compiles them (~10 s) and every
-later one loads them (~0.3 s).  :func:`warm` pays that first compile at a
-chosen moment: ``piezoctl warm-up``, which ``make install`` runs, and the
-parent of a process pool when :func:`cache_is_cold` says the workers would
-otherwise all compile the same kernels at once.
+Three moments, three functions:
+
+- :func:`warm` (``piezoctl warm-up``, run by ``make install``): compile every
+  kernel into numba's on-disk cache (the first time ~10 s, then ~0.3 s to
+  load), then build the ahead-of-time compiled copies of the entry kernels
+  (the fused loop, the open-loop drive; :mod:`piezoctl.jit.aot`, ~6 s each,
+  once per source), so that later commands start without numba at all.
+- :func:`prepare`: what a process needs before its runs: the fused loop
+  loaded (its compiled copy, else numba's).  Each pool worker calls it once.
+- :func:`cache_is_cold`: a cheap file check, without importing numba, for a
+  pool's parent: true when the workers would otherwise each compile the same
+  kernels at once (then the parent calls :func:`warm` before forking).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from piezoctl import jit
 from piezoctl.config import Config, default_gains
 from piezoctl.jit import LazyKernel
 
@@ -38,13 +45,26 @@ def _index_files(kernel) -> list[Path]:
     return sorted((src.parent / "__pycache__").glob(f"{src.stem}.{func.__qualname__}-*.nbi"))
 
 
-def cache_is_cold() -> bool:
-    """Whether some kernel has no cache index beside its source, or one older than the source.
+def _aot_ready() -> bool:
+    """Whether the fused loop has an up-to-date ahead-of-time compiled copy (and may load it)."""
+    from piezoctl.jit import aot
+    from piezoctl.sim import loop
 
-    A cheap file check (no numba import).  True also when numba keeps its
-    cache elsewhere (a read-only install); then a warm-up in the parent is one
-    extra cache load, never a compile per worker.
+    k = loop.closed_loop
+    return (isinstance(k, LazyKernel) and k.aot_signature is not None and aot.enabled()
+            and aot.find(k.py_func, k.aot_signature) is not None)
+
+
+def cache_is_cold() -> bool:
+    """Whether a run would compile: no up-to-date compiled fused loop, and some kernel's numba cache is stale.
+
+    A cheap file check (no numba import): numba's cache index beside each
+    kernel's source, older than the source or missing.  True also when numba
+    keeps its cache elsewhere (a read-only install); then a warm-up in the
+    parent is one extra cache load, never a compile per worker.
     """
+    if _aot_ready():
+        return False
     for kernel in _kernels():
         src = Path(kernel.py_func.__code__.co_filename)
         index = _index_files(kernel)
@@ -53,36 +73,67 @@ def cache_is_cold() -> bool:
     return False
 
 
-def warm(cfg: Config | None = None) -> dict[str, float]:
-    """Run every simulation kernel once on a short run; returns seconds per step.
+def prepare(cfg: Config | None = None) -> None:
+    """Load the fused loop into this process (a 2-ms run per controller kind of ``cfg``)."""
+    from piezoctl.sim.tracking import run_tracking
+
+    cfg = cfg or Config(gains=default_gains())
+    kinds = {"pid" if g.controller == "pid" else "composite": name for name, g in cfg.gains.items()}
+    for name in kinds.values():
+        run_tracking(cfg, name, cfg.reference.omega_rad_s[0], None, duration_s=0.002)
+
+
+def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str]:
+    """Fill numba's cache with every simulation kernel, then build the ahead-of-time copies.
 
     A 20-ms run of each controller kind of ``cfg`` (default: the embedded
     paper set-up; the fused loop holds the PID's kernel too), one open-loop
     drive and one sample of the step objects, so each kernel sees the
-    argument types real runs give it.
+    argument types real runs give it; all through numba's JIT
+    (:func:`piezoctl.jit.jit_only`), so its cache serves where no compiled copy
+    loads.  Then, with ``ahead``, each entry kernel is compiled ahead of time
+    (seconds, once per source; a failure, e.g. no C compiler, is reported in
+    the result under ``aot_error`` and leaves the JIT in use).
+
+    Returns
+    -------
+    dict
+        ``closed_loop_s``, ``stage_s`` and ``aot_s`` (s), and ``aot_error`` when a build failed.
     """
     from piezoctl.controllers.composite import make_controller
     from piezoctl.models.stage import VirtualStage, build_stage_physics
     from piezoctl.sim.tracking import run_tracking
 
     cfg = cfg or Config(gains=default_gains())
-    times: dict[str, float] = {}
+    times: dict[str, float | str] = {}
     t0 = time.perf_counter()
     kinds = {"pid" if g.controller == "pid" else "composite": name for name, g in cfg.gains.items()}
     omega = cfg.reference.omega_rad_s[0]
-    for name in kinds.values():
-        run_tracking(cfg, name, omega, None, duration_s=0.02)
-        ctrl = make_controller(cfg.gains[name], cfg.model, cfg.dt_s, 1.0)
-        ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0)
-    times["closed_loop_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    stage = VirtualStage(build_stage_physics(cfg.stage, cfg.dt_s), seed=cfg.stage.seed)
-    stage.run_open_loop(np.zeros(10))
-    stage.write_v(stage.read_v())
-    times["stage_s"] = time.perf_counter() - t0
+    with jit.jit_only():
+        for name in kinds.values():
+            run_tracking(cfg, name, omega, None, duration_s=0.02)
+            ctrl = make_controller(cfg.gains[name], cfg.model, cfg.dt_s, 1.0)
+            ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0)
+        times["closed_loop_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        stage = VirtualStage(build_stage_physics(cfg.stage, cfg.dt_s), seed=cfg.stage.seed)
+        stage.run_open_loop(np.zeros(10))
+        stage.write_v(stage.read_v())
+        times["stage_s"] = time.perf_counter() - t0
+    if ahead:
+        t0 = time.perf_counter()
+        for kernel in jit.entry_kernels():
+            try:
+                kernel.build_ahead()
+            except Exception as exc:  # no compiler, no numba.pycc, ...: the JIT serves, slower to start
+                times["aot_error"] = f"{kernel.__name__}: {type(exc).__name__}: {exc}".splitlines()[0]
+        times["aot_s"] = time.perf_counter() - t0
     return times
 
 
 def kernels_loaded() -> bool:
-    """Whether every simulation kernel is a numba dispatcher already (this process warmed)."""
-    return not any(isinstance(k, LazyKernel) and k.dispatcher is None for k in _kernels())
+    """Whether this process has its fused loop loaded already (a compiled copy or numba's)."""
+    from piezoctl.sim import loop
+
+    k = loop.closed_loop
+    return not isinstance(k, LazyKernel) or k.dispatcher is not None

@@ -17,18 +17,30 @@ microseconds without numba at all (``check``).
 
 :func:`piezoctl.sim.warmup.warm` loads (or compiles into numba's cache)
 every kernel the simulator uses; ``piezoctl warm-up`` (run by ``make
-install``) and each process-pool worker at its start call it.
+install``) calls it.
+
+An entry kernel (one Python calls, no kernel calls) may also be declared
+``@njit(cache=True, aot=SIGNATURE)``: its first call then loads an
+ahead-of-time compiled copy (:mod:`piezoctl.jit.aot`) when one is built and
+up to date, and numba is never imported; otherwise it runs through numba's
+JIT as any kernel.  Such a kernel stays a :class:`LazyKernel` in its module
+(never rebound to a dispatcher), so kernels must not call it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import types
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
+from piezoctl.jit import aot as _aot
+
 _PENDING: list[LazyKernel] = []
+_ENTRIES: list[LazyKernel] = []  # kernels declared with an ahead-of-time signature
 _NUMBA: Any = None
+_JIT_ONLY = False  # jit_only(): entry kernels run through numba even where a compiled copy exists
 
 
 class LazyKernel:
@@ -40,12 +52,18 @@ class LazyKernel:
         The kernel's Python source function.
     options : dict
         Keyword arguments for ``numba.njit`` (``cache``, ``inline`` ...).
+    aot_signature : str, optional
+        A numba signature (``"i8(i8, f8[::1])"``): an entry kernel, whose first
+        call loads its ahead-of-time compiled copy when one is up to date.
     """
 
-    def __init__(self, py_func: Callable, options: dict[str, Any]) -> None:
-        self.py_func = py_func
+    def __init__(self, py_func: Callable, options: dict[str, Any], aot_signature: str | None = None) -> None:
+        self.py_func: Any = py_func
         self.options = options
-        self.dispatcher: Any = None
+        self.aot_signature = aot_signature
+        self.jit: Any = None         # the numba dispatcher, once made
+        self.dispatcher: Any = None  # what a call runs: the compiled copy or ``jit``
+        self.compiled_ahead = False  # whether ``dispatcher`` is the ahead-of-time compiled copy
         self.__name__ = py_func.__name__
         self.__qualname__ = py_func.__qualname__
         self.__module__ = py_func.__module__
@@ -53,25 +71,56 @@ class LazyKernel:
         self.__wrapped__ = py_func
 
     def __call__(self, *args: Any) -> Any:
-        if self.dispatcher is None:
+        d = self.dispatcher
+        if d is None or _JIT_ONLY:
+            d = self.resolve()
+        return d(*args)
+
+    def resolve(self) -> Any:
+        """What a call runs (loading the compiled copy, or numba, now if not yet done)."""
+        if _JIT_ONLY:
             materialise()
-        return self.dispatcher(*args)
+            return self.jit
+        if self.dispatcher is None:
+            compiled = _aot.load(self.py_func, self.aot_signature) if self.aot_signature else None
+            if compiled is not None:
+                self.dispatcher, self.compiled_ahead = compiled, True
+            else:
+                materialise()
+                self.dispatcher = self.jit
+        return self.dispatcher
+
+    def build_ahead(self) -> Any:
+        """Compile this entry kernel ahead of time (seconds, once per source); returns the module path."""
+        if self.aot_signature is None:
+            raise TypeError(f"{self!r} has no ahead-of-time signature")
+        materialise()  # the kernels it calls must be numba dispatchers
+        return _aot.build(self.py_func, self.aot_signature)
 
     def __repr__(self) -> str:
-        state = "compiled" if self.dispatcher is not None else "not yet compiled"
+        state = ("compiled ahead of time" if self.compiled_ahead else
+                 "compiled" if self.dispatcher is not None else "not yet compiled")
         return f"<LazyKernel {self.__module__}.{self.__qualname__} ({state})>"
 
 
-def njit(*args: Any, **options: Any) -> Any:
-    """Drop-in for ``numba.njit`` (``@njit`` or ``@njit(cache=True, ...)``), made lazy."""
-    if args and callable(args[0]) and not options:
+def njit(*args: Any, aot: str | None = None, **options: Any) -> Any:
+    """Drop-in for ``numba.njit`` (``@njit`` or ``@njit(cache=True, ...)``), made lazy.
+
+    ``aot`` (a numba signature) marks an entry kernel with an ahead-of-time compiled copy.
+    """
+    if args and callable(args[0]) and not options and aot is None:
         return njit()(args[0])
 
     def deco(func: Callable) -> Any:
-        if _NUMBA is not None:
+        if _NUMBA is not None and aot is None:
             return _NUMBA.njit(**options)(func)
-        kernel = LazyKernel(func, options)
-        _PENDING.append(kernel)
+        kernel = LazyKernel(func, options, aot)
+        if aot is not None:
+            _ENTRIES.append(kernel)
+        if _NUMBA is not None:
+            kernel.jit = _NUMBA.njit(**options)(func)
+        else:
+            _PENDING.append(kernel)
         return kernel
 
     return deco
@@ -84,19 +133,37 @@ def materialise() -> None:
         import numba
 
         _NUMBA = numba
-    pending = [k for k in _PENDING if k.dispatcher is None]
+    pending = [k for k in _PENDING if k.jit is None]
     _PENDING.clear()
     if not pending:
         return
     for k in pending:
-        k.dispatcher = _NUMBA.njit(**k.options)(k.py_func)
+        k.jit = _NUMBA.njit(**k.options)(k.py_func)
+        if k.aot_signature is None:
+            k.dispatcher = k.jit
     for name, mod in list(sys.modules.items()):
         if not (name == "piezoctl" or name.startswith("piezoctl.")) or mod is None:
             continue
         space = vars(mod)
         for attr, value in list(space.items()):
-            if isinstance(value, LazyKernel) and value.dispatcher is not None:
+            if isinstance(value, LazyKernel) and value.aot_signature is None and value.dispatcher is not None:
                 space[attr] = value.dispatcher
+
+
+def entry_kernels() -> list[LazyKernel]:
+    """Every kernel declared with an ahead-of-time signature in the modules imported so far."""
+    return list(_ENTRIES)
+
+
+@contextlib.contextmanager
+def jit_only() -> Iterator[None]:
+    """Within: entry kernels run through numba's JIT (to fill its cache, or to compare the two)."""
+    global _JIT_ONLY
+    before, _JIT_ONLY = _JIT_ONLY, True
+    try:
+        yield
+    finally:
+        _JIT_ONLY = before
 
 
 def is_loaded() -> bool:
