@@ -3,6 +3,10 @@
 * :data:`DATASET_OPTIONS`: gzip (level 4) with the shuffle filter, and HDF5's
   ``fletcher32`` checksum on every chunk, so that a flipped bit in a dataset is
   an error on read, not a silently different number.
+  :func:`dataset_options` keeps gzip only where it pays: a noisy float64
+  trace (a controller output, an observer estimate) shrinks by 15-20 % for 6x
+  the write time, so it is stored raw (still checksummed), while a time axis
+  or a quantised ADC/DAC reading (2-3x smaller) stays compressed.
 * :data:`LIBVER`: the HDF5 1.8 file format, whose superblock and object headers
   (where attributes live) carry checksums too; read by HDF5 >= 1.8 (MATLAB's
   ``h5read`` since R2011, h5netcdf, xarray).
@@ -26,17 +30,48 @@ import hashlib
 import io
 import os
 import shutil
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
+import numpy as np
 
 from piezoctl.errors import DataError, StorageError
 from piezoctl.io.atomic import DeferredSigint, atomic_write, fsync_dir, storage_error, tmp_name
 
 #: Options of every dataset piezoctl writes.
 DATASET_OPTIONS: dict = {"compression": "gzip", "compression_opts": 4, "shuffle": True, "fletcher32": True}
+#: Options of a dataset stored uncompressed (still checksummed).
+RAW_OPTIONS: dict = {"fletcher32": True}
+#: gzip is kept where a probe compresses to at most this fraction of its size.
+COMPRESS_BELOW = 0.7
+#: Samples probed from the start of a dataset by :func:`dataset_options`.
+PROBE_SAMPLES = 8192
+
+
+def dataset_options(data: np.ndarray) -> dict:
+    """Dataset options for ``data``: :data:`DATASET_OPTIONS` where gzip pays, else :data:`RAW_OPTIONS`.
+
+    A probe of :data:`PROBE_SAMPLES` values in four blocks spread over the
+    array (a run's first second is not its typical second), byte-shuffled as
+    HDF5's shuffle filter does, is compressed with zlib; at most
+    :data:`COMPRESS_BELOW` of its size keeps gzip (small arrays always do).
+    Either way every chunk carries a fletcher32 checksum, and any HDF5 reader
+    reads both without a plugin.
+    """
+    arr = np.ascontiguousarray(data)
+    if arr.size <= PROBE_SAMPLES or arr.dtype.itemsize == 1:
+        return DATASET_OPTIONS
+    flat, block = arr.reshape(-1), PROBE_SAMPLES // 4
+    starts = np.linspace(0, flat.size - block, 4).astype(int)
+    probe = np.concatenate([flat[i:i + block] for i in starts])
+    shuffled = probe.view(np.uint8).reshape(-1, arr.dtype.itemsize).T.tobytes()
+    ratio = len(zlib.compress(shuffled, 1)) / len(shuffled)
+    return DATASET_OPTIONS if ratio <= COMPRESS_BELOW else RAW_OPTIONS
+
+
 #: File format bounds: HDF5 1.8 (checksummed metadata).
 LIBVER = ("v108", "v108")
 #: Size of the user block that holds the checksum, bytes.

@@ -8,8 +8,8 @@ Layout of ``traces.h5``::
     /runs/<name>/x_d, x, e 1-D, um, t attached as dimension 0
     /runs/<name>/u, ...    1-D, V (and u1, u2, u3, d_hat, f_hat where present)
 
-Every dataset carries a ``units`` attribute and is written with gzip, shuffle
-and a fletcher32 checksum (:data:`~piezoctl.io.hdf5.DATASET_OPTIONS`), so
+Every dataset carries a ``units`` attribute and a fletcher32 checksum, with
+gzip and shuffle where they pay (:func:`~piezoctl.io.hdf5.dataset_options`), so
 MATLAB's ``h5read`` and xarray (h5netcdf) open it directly and a damaged
 chunk is an error on read.  The file is built in memory and written
 atomically (:func:`~piezoctl.io.hdf5.h5_writer`).
@@ -26,7 +26,7 @@ import numpy as np
 
 from piezoctl import __version__
 from piezoctl.errors import DataError
-from piezoctl.io.hdf5 import DATASET_OPTIONS, h5_writer
+from piezoctl.io.hdf5 import dataset_options, h5_writer
 
 LONG_NAMES = {
     "t": "time", "x_d": "reference position", "x": "measured position", "e": "tracking error x - x_d",
@@ -82,8 +82,8 @@ def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarr
     g = parent.create_group(name)
     for k, v in attrs.items():
         g.attrs[k] = _attr(v)
-    opts = DATASET_OPTIONS
-    t = g.create_dataset("t", data=np.asarray(traces["t"], dtype=np.float64), **opts)
+    t_s = np.asarray(traces["t"], dtype=np.float64)
+    t = g.create_dataset("t", data=t_s, **dataset_options(t_s))
     t.attrs["units"] = units["t"]
     t.attrs["long_name"] = names["t"]
     t.make_scale("t")
@@ -93,7 +93,7 @@ def write_run_group(parent: h5py.Group, name: str, traces: Mapping[str, np.ndarr
         arr = np.asarray(data, dtype=np.float64)
         if arr.shape != t.shape:
             raise DataError(f"trace {key} has shape {arr.shape}, t has {t.shape}")
-        ds = g.create_dataset(key, data=arr, **opts)
+        ds = g.create_dataset(key, data=arr, **dataset_options(arr))
         ds.attrs["units"] = units[key]
         ds.attrs["long_name"] = names.get(key, key)
         ds.dims[0].attach_scale(t)
