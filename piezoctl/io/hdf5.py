@@ -48,7 +48,7 @@ RAW_OPTIONS: dict = {"fletcher32": True}
 #: gzip is kept where a probe compresses to at most this fraction of its size.
 COMPRESS_BELOW = 0.7
 #: Samples probed from the start of a dataset by :func:`dataset_options`.
-PROBE_SAMPLES = 8192
+PROBE_SAMPLES = 4096
 
 
 def dataset_options(data: np.ndarray) -> dict:
