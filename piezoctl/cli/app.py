@@ -23,7 +23,7 @@ try:  # recent typer carries its own copy of click, whose exceptions are the one
 except ImportError:  # pragma: no cover - typer on the real click
     from click import exceptions as click  # type: ignore[no-redef]
 
-from piezoctl import __version__
+import piezoctl
 from piezoctl.errors import PiezoctlError
 
 #: Exit code of every user error: a bad option value, a bad config, a missing file.
@@ -112,7 +112,7 @@ OmegaOpt = Annotated[float | None, typer.Option(
 
 def _version(value: bool) -> None:
     if value:
-        typer.echo(f"piezoctl {__version__}")
+        typer.echo(f"piezoctl {piezoctl.__version__}")  # read only when asked (importlib.metadata)
         raise typer.Exit()
 
 

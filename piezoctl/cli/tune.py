@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-import yaml
 
 from piezoctl.cli.app import ConfigArg, ControllerName, OutOpt, app, bounded, fail, load
 from piezoctl.cli.progress import Progress, make_progress
@@ -70,6 +69,8 @@ def tune(
             f"{verdict.spectral_radius_true_plant:.4f} (stage's plant)\n",
             f"# use it in a config as  gains: {{{controller.value}: {name}}}\n",
         ])
+        import yaml  # only when writing (its import is ~15 ms of every command's start)
+
         body = {"controller": controller.value, **gain_set_to_dict(result.after)}
         with staged_run_dir(folder) as tmp:
             (tmp / "config.yaml").write_text(text)
