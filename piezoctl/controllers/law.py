@@ -54,6 +54,33 @@ def memory_length(period_samples: float, q_half_width: int = 0) -> int:
 
 
 @njit(cache=True, inline="always")
+def ring_index(i, m):
+    """``i % m`` (Python's sign rule, m > 0) without a division when -m <= i < 2m.
+
+    The per-sample indices of the ring buffer are nearly always in that range;
+    an integer division costs more than the rest of the index arithmetic.
+    """
+    if i >= m:
+        i -= m
+        if i >= m:
+            i %= m
+    elif i < 0:
+        i += m
+        if i < 0:
+            i %= m
+    return i
+
+
+@njit(cache=True, inline="always")
+def interpolated(mem, slot, frac):
+    """``(1 - frac) mem[slot] + frac mem[slot + 1]``, the second index wrapped around the ring."""
+    nxt = slot + 1
+    if nxt == mem.size:
+        nxt = 0
+    return (1.0 - frac) * mem[slot] + frac * mem[nxt]
+
+
+@njit(cache=True, inline="always")
 def delayed(mem, pos):
     """f̂ at the fractional sample index ``pos`` (< current k), interpolated linearly.
 
@@ -61,12 +88,10 @@ def delayed(mem, pos):
     than the reach back, so they map to unwritten slots).
     """
     i0 = int(np.floor(pos))
-    frac = pos - i0
-    m = mem.size
-    return (1.0 - frac) * mem[i0 % m] + frac * mem[(i0 + 1) % m]
+    return interpolated(mem, ring_index(i0, mem.size), pos - i0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     """One sample of the composite law; returns u (amplifier-input V).
 
@@ -90,6 +115,17 @@ def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     parts : ndarray, shape (6,)
         Receives u1, u2, u3 (V), d̂ (V/s^2), f̂ (V/s), r (V/s).
     """
+    return composite_law(p, s, mem, phase_lookup(table, phase), x, xd, dxd, ddxd, parts)
+
+
+@njit(cache=True, inline="always")
+def composite_law(p, s, mem, h1, x, xd, dxd, ddxd, parts):
+    """:func:`composite_step` with the phase table already read: ``h1 = H(x, t_k, ω)`` (eq 6), sensor V.
+
+    The table read depends on the reference alone, so the fused loop does all of
+    them in a pass of its own before the samples (same values, same order of
+    operations), which leaves the per-sample chain shorter.
+    """
     a1, a2, b = p[C_A1], p[C_A2], p[C_B]
     alpha, lam, k1, kq, kp = p[C_ALPHA], p[C_LAM], p[C_K1], p[C_KQ], p[C_KP]
     dt, nper, kappa = p[C_DT], p[C_N], p[C_KAPPA]
@@ -100,27 +136,35 @@ def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     d_hat = s[S_Z] + k1 * r  # eq 22
     # The model-based terms shared by eq 17, 19 and 23: a1 δx + a2 x - α δx + α δx_d + δ²x_d.
     base = a1 * dx + a2 * x - alpha * dx + alpha * dxd + ddxd
-    h_ff = b * kappa * phase_lookup(table, phase)  # eq 7: h = b |Ain|/|Aout| H(x, t_k, ω), H of eq 6
+    h_ff = b * kappa * h1  # eq 7: h = b |Ain|/|Aout| H(x, t_k, ω), H of eq 6
 
     f_hat = 0.0
     if nper > 0.0:  # the learning law of eq 34 (proposed only)
+        m = mem.size
         if k <= nper:
             f_hat = -kp * (k / nper) * r  # eq 34, first case: t_k <= NΔT
+            slot = ring_index(k, m)
         else:
             qm = int(p[C_QM])
+            pos = k - nper  # t_k - NΔT in samples
+            i0 = int(np.floor(pos))
+            s0 = ring_index(i0, m)  # the one modulo of the step; the other slots are offsets from it
             if qm == 0:
-                f_del = delayed(mem, k - nper)  # f̂(x, t_k - NΔT)
+                f_del = interpolated(mem, s0, pos - i0)  # f̂(x, t_k - NΔT)
             else:  # Q[f̂](t_k - NΔT): the optional zero-phase Q-filter (not in the paper)
                 f_del = 0.0
                 for j in range(-qm, qm + 1):
-                    f_del += p[N_CTRL_PARAMS + qm + j] * delayed(mem, k - nper + j)
+                    pj = pos + j
+                    ij = int(np.floor(pj))
+                    f_del += p[N_CTRL_PARAMS + qm + j] * interpolated(mem, ring_index(s0 + (ij - i0), m), pj - ij)
             rho = p[C_RHO]
             if f_del > rho:  # eq 35: Sat_ρ
                 f_del = rho
             elif f_del < -rho:
                 f_del = -rho
             f_hat = f_del - kp * r  # eq 34, second case: t_k > NΔT
-        mem[k % mem.size] = f_hat
+            slot = ring_index(s0 + (k - i0), m)  # k mod m, from i0's slot
+        mem[slot] = f_hat
 
     u1 = (base - d_hat - lam * r) / b  # eq 19
     u2 = -h_ff / b  # eq 20: -|Ain|/|Aout| H

@@ -37,7 +37,7 @@ T_EPREV, T_I, T_D, T_X1, T_X2, T_Y1, T_Y2, T_K = range(8)
 N_PID_STATE = 8
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pid_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     """One sample of the PID baseline; same signature as ``composite_step``.
 

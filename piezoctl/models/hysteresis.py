@@ -78,12 +78,15 @@ def play_step(w0, weights, thresholds, state, u):
     """One sample of Γ[u]; updates the play outputs ``state`` in place."""
     g = w0 * u
     for i in range(weights.size):
+        # F_r = max(u - r, min(u + r, y)) as two selects (vmaxsd/vminsd, no branch to mispredict when
+        # sensor noise dithers u at a turning point); for r >= 0 the same value as "if u - r > y: y = u - r
+        # elif u + r < y: y = u + r", NaN included (a comparison with NaN is false: y is kept).
         r = thresholds[i]
         y = state[i]
-        if u - r > y:
-            y = u - r
-        elif u + r < y:
-            y = u + r
+        lo = u - r
+        y = lo if lo > y else y
+        hi = u + r
+        y = hi if hi < y else y
         state[i] = y
         g += weights[i] * y
     return g

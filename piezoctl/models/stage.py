@@ -147,7 +147,14 @@ def quantize(v, lsb, lo, hi):
     elif v > hi:
         v = hi
     if lsb > 0.0:
-        v = lo + np.floor((v - lo) / lsb + 0.5) * lsb
+        # The code floor((v - lo)/lsb + 0.5), with the division (on the loop's critical path) replaced by a
+        # product where that cannot change the code: the two quotients differ by < 1e-8 codes for up to
+        # 2^26 codes, so a rounded value farther than 1e-6 from a code boundary floors the same.
+        t = (v - lo) * (1.0 / lsb) + 0.5
+        c = np.floor(t)
+        if t - c < 1e-6 or t - c > 1.0 - 1e-6 or t > 6.7e7:
+            c = np.floor((v - lo) / lsb + 0.5)  # near a boundary: the exact quotient decides
+        v = lo + c * lsb
         if v > hi:
             v = hi
     return v
@@ -168,13 +175,29 @@ def stage_apply(p, xv, play, weights, thresholds, u_cmd, t):
     returns the voltage that reached the amplifier input after the DAC and
     the clamp.
     """
+    return stage_apply_drift(p, xv, play, weights, thresholds, u_cmd, drift_term(p, t))
+
+
+@njit(cache=True, inline="always")
+def drift_term(p, t):
+    """The varying part ``d1 sin(ω_d t)`` of the drift d(t) of eq 60 at time ``t`` (s), sensor V/s^2."""
+    return p[P_D1] * np.sin(p[P_DW] * t)
+
+
+@njit(cache=True, inline="always")
+def stage_apply_drift(p, xv, play, weights, thresholds, u_cmd, drift):
+    """:func:`stage_apply` with the drift's varying part already evaluated: ``drift`` = :func:`drift_term`.
+
+    It depends on time alone, so the fused loop evaluates it for every sample
+    in a pass of its own (same values), off the per-sample chain.
+    """
     u = quantize(u_cmd, p[P_DAC_LSB], p[P_DAC_LO], p[P_DAC_HI])
     if u < p[P_AMP_LO]:
         u = p[P_AMP_LO]
     elif u > p[P_AMP_HI]:
         u = p[P_AMP_HI]
     g = play_step(p[P_W0], weights, thresholds, play, u)  # Γ[u]: b Γ[u] = b u + h(x, t) of eq 3
-    w = p[P_B] * g + p[P_D0] + p[P_D1] * np.sin(p[P_DW] * t)  # eq 3's right side; d(t) of eq 60
+    w = p[P_B] * g + p[P_D0] + drift  # eq 3's right side; d(t) = d0 + d1 sin(ω_d t) of eq 60
     x, v = xv[0], xv[1]
     # eq 3 over one sample, w held: [x, x']_{k+1} = Φ [x, x']_k + Γ w (exact ZOH of eq 3; cf. eq 8).
     xv[0] = p[P_PHI00] * x + p[P_PHI01] * v + p[P_G0] * w

@@ -27,9 +27,9 @@ def phase_lookup(table, phase):
     pos = phase * (m / (2.0 * np.pi))
     i = np.floor(pos)
     f = pos - i
-    i0 = int(i) % m
-    if i0 < 0:
-        i0 += m
+    i0 = int(i)
+    if i0 < 0 or i0 >= m:  # a phase outside [0, 2π) (or rounded up to 2π): wrap, as Python's % does
+        i0 %= m
     i1 = i0 + 1
     if i1 == m:
         i1 = 0

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from piezoctl.controllers.law import composite_step
+from piezoctl.controllers.law import PARTS, composite_law, composite_step  # noqa: F401  (composite_step: the step kernel)
 from piezoctl.controllers.pid import pid_step
 from piezoctl.controllers.protocol import KERNEL_COMPOSITE, KERNEL_PID  # noqa: F401  (kernel_id values)
 from piezoctl.jit import njit
-from piezoctl.models.stage import P_DT, stage_apply, stage_measure
+from piezoctl.models.stage import P_DT, drift_term, stage_apply_drift, stage_measure
+from piezoctl.models.static import phase_lookup
 
 # Controller kernels by ``kernel_id`` (defined once, in controllers.protocol).  An integer switch,
 # not a function-typed argument: numba's on-disk cache index cannot hold function types safely.
@@ -42,22 +43,42 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
     samples completed; fewer than ``xd.size`` means the run diverged (a
     non-finite u or a position beyond :data:`DIVERGED_V`).
     """
+    n = xd.size
     dt = sp[P_DT]
+    # What depends on time alone, evaluated for every sample first (the same calls on the same values as
+    # inside the step): the drift's sine and, for the composite law, the hysteresis table read.  The
+    # per-sample chain below is then the one a sample truly needs: x -> y -> u -> Γ[u] -> x.
+    drift = np.empty(n)
+    for k in range(n):
+        drift[k] = drift_term(sp, k * dt)
+    pid = kernel_id == KERNEL_PID
+    h1 = np.empty(0 if pid else n)
+    for k in range(h1.size):
+        h1[k] = phase_lookup(table, phase[k])
     parts = np.zeros(parts_out.shape[0])
-    for k in range(xd.size):
+    six = parts.size == len(PARTS)
+    for k in range(n):
         y = stage_measure(sp, xv, noise[k])
         xt = xv[0]
-        if kernel_id == KERNEL_PID:
+        if pid:
             u = pid_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
         else:
-            u = composite_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+            u = composite_law(cp, cs, mem, h1[k], y, xd[k], dxd[k], ddxd[k], parts)
         if not np.isfinite(u) or abs(xv[0]) > DIVERGED_V:
             return k
-        ua = stage_apply(sp, xv, play, weights, thresholds, u, k * dt)
+        ua = stage_apply_drift(sp, xv, play, weights, thresholds, u, drift[k])
         x_out[k] = y
         xt_out[k] = xt
         u_out[k] = u
         ua_out[k] = ua
-        for j in range(parts.size):
-            parts_out[j, k] = parts[j]
-    return xd.size
+        if six:  # the usual layout, as six plain stores
+            parts_out[0, k] = parts[0]
+            parts_out[1, k] = parts[1]
+            parts_out[2, k] = parts[2]
+            parts_out[3, k] = parts[3]
+            parts_out[4, k] = parts[4]
+            parts_out[5, k] = parts[5]
+        else:
+            for j in range(parts.size):
+                parts_out[j, k] = parts[j]
+    return n
