@@ -80,7 +80,7 @@ def feedforward_attr(origin: str) -> str:
 
 def run_one(spec, table, origin: str = "") -> Outcome:
     """Run one spec on the virtual stage and summarise it (never raises for a failed run)."""
-    from piezoctl.sim.tracking import TRACE_UNITS, run_tracking
+    from piezoctl.sim.tracking import TRACE_UNITS, run_summary, run_tracking
 
     t0 = time.perf_counter()
     summary = {"key": spec.key, "index": spec.index, "controller": spec.controller,
@@ -93,16 +93,21 @@ def run_one(spec, table, origin: str = "") -> Outcome:
     try:
         if origin.startswith(FAILED):
             raise PiezoctlError(f"no feedforward table: {origin[len(FAILED):]}")
-        result = run_tracking(spec.config, spec.controller, spec.omega_rad_s, table, spec.duration_s)
+        lo, hi = amplifier_rails(spec.config.stage)
+        args = (spec.config, spec.controller, spec.omega_rad_s, table, spec.duration_s)
+        if spec.keep_traces:
+            result = run_tracking(*args)
+            u = result.traces["u"]
+            metrics, frac = result.metrics, float(np.count_nonzero((u <= lo) | (u >= hi))) / max(1, u.size)
+        else:  # the same metrics, without allocating traces that would be dropped
+            brief = run_summary(*args, rails_v=(lo, hi))
+            metrics, frac = brief.metrics, brief.rail_frac
     except SimulationError as exc:
         summary.update(status="diverged", reason=str(exc))
     except PiezoctlError as exc:
         summary.update(status="error", reason=" ".join(str(exc).split()))
     else:
-        lo, hi = amplifier_rails(spec.config.stage)
-        u = result.traces["u"]
-        frac = float(np.count_nonzero((u <= lo) | (u >= hi))) / max(1, u.size)
-        summary.update(asdict(result.metrics), saturated_frac=frac)
+        summary.update(asdict(metrics), saturated_frac=frac)
         if frac > spec.saturation_frac:
             summary.update(status="saturated",
                            reason=f"u at the amplifier rail ({lo:g} or {hi:g} V) for {100 * frac:.1f} % "

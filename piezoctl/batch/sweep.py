@@ -31,9 +31,8 @@ import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import yaml
-
 from piezoctl.config import CONTROLLERS, Config, config_to_dict, load_config_text
+from piezoctl.config.loader import load_config_data
 from piezoctl.config.reader import suggest
 from piezoctl.errors import ConfigError
 
@@ -42,7 +41,6 @@ NOT_SWEPT = {
     "reference.omega_rad_s": "ω is an axis of its own; use --omega",
     "compare": "the compare section configures the sweep itself",
 }
-_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 
 def resolve_path(name: str, tree: dict, origin: str) -> tuple[str, ...]:
@@ -99,7 +97,11 @@ def with_overrides(tree: dict, overrides) -> dict:
 
 
 def validate_tree(tree: dict, origin: str, base_dir: Path) -> Config:
-    """Validate a plain-data config with :func:`load_config_text`; problems name ``origin``.
+    """Validate a plain-data config as a config file is validated; problems name ``origin``.
+
+    The data goes to :func:`~piezoctl.config.loader.load_config_data` as it is:
+    the same rules as the YAML text it would be written as, without the YAML
+    round trip (which was most of the cost of planning a large sweep).
 
     Raises
     ------
@@ -107,13 +109,10 @@ def validate_tree(tree: dict, origin: str, base_dir: Path) -> Config:
         One line per problem: ``<origin>: <path> = <value> <problem>; allowed: ...``.
     """
     defaults = _default_tree()
-    # A section left out takes its defaults, so it need not be parsed again: the
-    # text holds only the sections that differ (the YAML parse is most of the cost).
+    # A section left out takes its defaults: only the sections that differ are validated as given.
     sparse = {k: v for k, v in tree.items() if defaults.get(k, ...) != v}
-    text = yaml.dump(sparse, Dumper=_DUMPER, sort_keys=False, default_flow_style=None,
-                     allow_unicode=True, width=100) if sparse else "{}\n"
     try:
-        return load_config_text(text, source="<sweep>", base_dir=base_dir)
+        return load_config_data(sparse, source="<sweep>", base_dir=base_dir)
     except ConfigError as exc:
         lines = [re.sub(r"^<sweep>:\d+: ", "", line) for line in exc.problems]
         raise ConfigError([f"{origin}: {line}" for line in lines]) from None

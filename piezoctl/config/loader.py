@@ -148,6 +148,29 @@ def load_config_text(text: str, source: str = "<string>",
     raw: list[Found] = []
     data = to_data(root, source, lines, raw)
     found.extend(raw)
+    return _load_data(data, source, base_dir, lines, found, text)
+
+
+def load_config_data(data: dict, source: str = "<data>", base_dir: str | os.PathLike = ".") -> Config:
+    """Validate plain data as :func:`load_config_text` validates the YAML text it would be dumped as.
+
+    For data already in memory (a sweep point: :func:`~piezoctl.config.config_to_dict` with
+    overrides): the same rules and messages, without writing and parsing YAML, so without
+    lines (each problem names ``<source>:1``).  ``data`` is not modified.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`load_config_text`.
+    """
+    import copy
+
+    return _load_data(copy.deepcopy(data), source, base_dir, Lines(), Problems(source), "")
+
+
+def _load_data(data: Any, source: str, base_dir: str | os.PathLike, lines: Lines, found: Problems,
+               text: str) -> Config:
+    """The validation of :func:`load_config_text` from the plain data on (``data`` is modified)."""
     refs = Referrer(Path(base_dir), lines, found)
     sources = refs.read_all(data)
     _resolve_data_paths(data, Path(base_dir), lines, found)

@@ -20,6 +20,8 @@ the closed loop of :mod:`piezoctl.sim.loop` compiles as a whole.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,6 +220,14 @@ def run_open_loop(p, weights, thresholds, xv, play, u_cmd, noise, t0, y_out, u_o
         u_out[k] = stage_apply(p, xv, play, weights, thresholds, u_cmd[k], t0 + k * dt)
 
 
+#: First noise draws after seeding, ``(seed, n, noise_v) -> (noise V, generator state after)``, most recent
+#: last; only draws of at least _FIRST_NOISE_MIN samples (whole runs), so a few MB at most.
+_FIRST_NOISE: OrderedDict = OrderedDict()
+_FIRST_NOISE_KEPT = 4
+_FIRST_NOISE_MIN = 1000
+_FIRST_NOISE_LOCK = threading.Lock()
+
+
 class VirtualStage:
     """A stateful virtual stage with a sample-by-sample interface.
 
@@ -250,17 +260,42 @@ class VirtualStage:
         self.play = np.zeros(self.physics.hysteresis.n)
         self.k = 0
         self.rng = np.random.default_rng(self.seed)
+        self._fresh_rng = True  # nothing drawn since seeding: the first draw may come from _FIRST_NOISE
 
     @property
     def t_s(self) -> float:
         """Time of the current sample, s."""
         return self.k * self.physics.dt_s
 
-    def noise(self, n: int) -> np.ndarray:
-        """Draw the next ``n`` sensor-noise samples (V) from this stage's generator."""
+    def noise(self, n: int, shared: bool = False) -> np.ndarray:
+        """Draw the next ``n`` sensor-noise samples (V) from this stage's generator.
+
+        ``shared=True`` may return an array kept for later stages of the same seed
+        (the first draw after seeding), which the caller must only read.
+        """
         if self.physics.noise_v == 0.0:
             return np.zeros(n)
-        return self.rng.standard_normal(n) * self.physics.noise_v
+        if not self._fresh_rng or n < _FIRST_NOISE_MIN:
+            self._fresh_rng = False
+            return self.rng.standard_normal(n) * self.physics.noise_v
+        # The first draw after seeding depends on (seed, n, noise_v) alone: a sweep draws the same one for
+        # every run.  Keep it with the generator's state after it, and hand out a copy.
+        self._fresh_rng = False
+        key = (self.seed, int(n), float(self.physics.noise_v))
+        with _FIRST_NOISE_LOCK:
+            hit = _FIRST_NOISE.get(key)
+            if hit is not None:
+                _FIRST_NOISE.move_to_end(key)
+        if hit is None:
+            drawn = self.rng.standard_normal(n) * self.physics.noise_v
+            hit = (drawn, self.rng.bit_generator.state)
+            with _FIRST_NOISE_LOCK:
+                _FIRST_NOISE[key] = hit
+                while len(_FIRST_NOISE) > _FIRST_NOISE_KEPT:
+                    _FIRST_NOISE.popitem(last=False)
+        else:
+            self.rng.bit_generator.state = hit[1]
+        return hit[0] if shared else hit[0].copy()
 
     def read_v(self) -> float:
         """ADC reading of the position now, sensor V."""

@@ -41,20 +41,24 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
     and the controller parts ``parts_out[:, k]``, and the true (noise-free,
     unquantised) position ``xt_out[k]`` (sensor V) that reading was taken of.  Returns the number of
     samples completed; fewer than ``xd.size`` means the run diverged (a
-    non-finite u or a position beyond :data:`DIVERGED_V`).
+    non-finite u or a position beyond :data:`DIVERGED_V`); the outputs from that
+    sample on are then unspecified (``u_out`` and ``ua_out`` serve as scratch).
     """
     n = xd.size
     dt = sp[P_DT]
-    # What depends on time alone, evaluated for every sample first (the same calls on the same values as
-    # inside the step): the drift's sine and, for the composite law, the hysteresis table read.  The
-    # per-sample chain below is then the one a sample truly needs: x -> y -> u -> Γ[u] -> x.
-    drift = np.empty(n)
+    # What depends on time alone is evaluated for every sample first (the same calls on the same values
+    # as inside the step): the drift's sine and, for the composite law, the hysteresis table read.  The
+    # per-sample chain below is then the one a sample truly needs: x -> y -> u -> Γ[u] -> x.  They are
+    # kept in ua_out and u_out, whose sample k is written only after it was read at step k: no array to
+    # allocate (a fresh one costs a page fault per 4 KiB on first touch).
+    drift = ua_out
     for k in range(n):
         drift[k] = drift_term(sp, k * dt)
     pid = kernel_id == KERNEL_PID
-    h1 = np.empty(0 if pid else n)
-    for k in range(h1.size):
-        h1[k] = phase_lookup(table, phase[k])
+    h1 = u_out
+    if not pid:
+        for k in range(n):
+            h1[k] = phase_lookup(table, phase[k])
     parts = np.zeros(parts_out.shape[0])
     six = parts.size == len(PARTS)
     for k in range(n):
