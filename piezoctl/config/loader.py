@@ -165,7 +165,9 @@ def load_config_data(data: dict, source: str = "<data>", base_dir: str | os.Path
     """
     import copy
 
-    return _load_data(copy.deepcopy(data), source, base_dir, Lines(), Problems(source), "")
+    lines = Lines()
+    lines.value[()] = (source, 1)  # every problem is placed at the top of the (virtual) document
+    return _load_data(copy.deepcopy(data), source, base_dir, lines, Problems(source), "")
 
 
 def _load_data(data: Any, source: str, base_dir: str | os.PathLike, lines: Lines, found: Problems,
