@@ -115,16 +115,21 @@ def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     parts : ndarray, shape (6,)
         Receives u1, u2, u3 (V), d̂ (V/s^2), f̂ (V/s), r (V/s).
     """
-    return composite_law(p, s, mem, phase_lookup(table, phase), x, xd, dxd, ddxd, parts)
+    u, parts[I_U1], parts[I_U2], parts[I_U3], parts[I_DHAT], parts[I_FHAT], parts[I_R] = composite_law(
+        p, s, mem, phase_lookup(table, phase), x, xd, dxd, ddxd)
+    return u
 
 
 @njit(cache=True, inline="always")
-def composite_law(p, s, mem, h1, x, xd, dxd, ddxd, parts):
+def composite_law(p, s, mem, h1, x, xd, dxd, ddxd):
     """:func:`composite_step` with the phase table already read: ``h1 = H(x, t_k, ω)`` (eq 6), sensor V.
 
+    Returns ``(u, u1, u2, u3, d̂, f̂, r)`` (the parts in :data:`PARTS` order after u).
     The table read depends on the reference alone, so the fused loop does all of
     them in a pass of its own before the samples (same values, same order of
-    operations), which leaves the per-sample chain shorter.
+    operations), which leaves the per-sample chain shorter; the parts come back
+    as values, not through an array argument (an array handed to an inlined
+    kernel costs a reference-count increment and decrement, atomic, every sample).
     """
     a1, a2, b = p[C_A1], p[C_A2], p[C_B]
     alpha, lam, k1, kq, kp = p[C_ALPHA], p[C_LAM], p[C_K1], p[C_KQ], p[C_KP]
@@ -173,10 +178,4 @@ def composite_law(p, s, mem, h1, x, xd, dxd, ddxd, parts):
     s[S_Z] += dt * k1 * (base - h_ff - b * u - d_hat)  # eq 23: z_{k+1} = z_k + ΔT δz_k (forward Euler)
     s[S_XPREV] = x
     s[S_K] = k + 1
-    parts[I_U1] = u1
-    parts[I_U2] = u2
-    parts[I_U3] = u3
-    parts[I_DHAT] = d_hat
-    parts[I_FHAT] = f_hat
-    parts[I_R] = r
-    return u
+    return u, u1, u2, u3, d_hat, f_hat, r

@@ -44,6 +44,13 @@ def pid_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     ``mem``, ``table``, ``dxd``, ``ddxd`` and ``phase`` are unused (a PID has
     no learning memory and no hysteresis model).  Returns u, amplifier V.
     """
+    u, parts[I_U1], parts[I_U2], parts[I_U3], parts[I_DHAT], parts[I_FHAT], parts[I_R] = pid_law(p, s, x, xd)
+    return u
+
+
+@njit(cache=True, inline="always")
+def pid_law(p, s, x, xd):
+    """:func:`pid_step` returning ``(u, u1, u2, u3, d̂, f̂, r)`` as values (see ``law.composite_law``)."""
     dt = p[Q_DT]
     e = xd - x
     k = int(s[T_K])
@@ -65,13 +72,7 @@ def pid_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
         s[T_I] += dt * p[Q_KI] * e
     s[T_EPREV] = e
     s[T_K] = k + 1
-    parts[I_U1] = fb
-    parts[I_U2] = ff
-    parts[I_U3] = 0.0
-    parts[I_DHAT] = 0.0
-    parts[I_FHAT] = 0.0
-    parts[I_R] = e
-    return u
+    return u, fb, ff, 0.0, 0.0, 0.0, e
 
 
 def imc_gains(model: ModelParams, tau_c_s: float) -> tuple[float, float, float]:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from piezoctl.controllers.law import PARTS, composite_law, composite_step  # noqa: F401  (composite_step: the step kernel)
-from piezoctl.controllers.pid import pid_step
+from piezoctl.controllers.pid import pid_law, pid_step  # noqa: F401  (pid_step: the step kernel)
 from piezoctl.controllers.protocol import KERNEL_COMPOSITE, KERNEL_PID  # noqa: F401  (kernel_id values)
 from piezoctl.jit import njit
 from piezoctl.models.stage import P_DT, drift_term, stage_apply_drift, stage_measure
@@ -59,15 +59,14 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
     if not pid:
         for k in range(n):
             h1[k] = phase_lookup(table, phase[k])
-    parts = np.zeros(parts_out.shape[0])
-    six = parts.size == len(PARTS)
+    six = parts_out.shape[0] >= len(PARTS)  # (6, K) as documented; never written out of bounds
     for k in range(n):
         y = stage_measure(sp, xv, noise[k])
         xt = xv[0]
         if pid:
-            u = pid_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+            u, p0, p1, p2, p3, p4, p5 = pid_law(cp, cs, y, xd[k])
         else:
-            u = composite_law(cp, cs, mem, h1[k], y, xd[k], dxd[k], ddxd[k], parts)
+            u, p0, p1, p2, p3, p4, p5 = composite_law(cp, cs, mem, h1[k], y, xd[k], dxd[k], ddxd[k])
         if not np.isfinite(u) or abs(xv[0]) > DIVERGED_V:
             return k
         ua = stage_apply_drift(sp, xv, play, weights, thresholds, u, drift[k])
@@ -75,14 +74,11 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
         xt_out[k] = xt
         u_out[k] = u
         ua_out[k] = ua
-        if six:  # the usual layout, as six plain stores
-            parts_out[0, k] = parts[0]
-            parts_out[1, k] = parts[1]
-            parts_out[2, k] = parts[2]
-            parts_out[3, k] = parts[3]
-            parts_out[4, k] = parts[4]
-            parts_out[5, k] = parts[5]
-        else:
-            for j in range(parts.size):
-                parts_out[j, k] = parts[j]
+        if six:  # the parts in PARTS order: u1, u2, u3, d̂, f̂, r
+            parts_out[0, k] = p0
+            parts_out[1, k] = p1
+            parts_out[2, k] = p2
+            parts_out[3, k] = p3
+            parts_out[4, k] = p4
+            parts_out[5, k] = p5
     return n
