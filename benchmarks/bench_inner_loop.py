@@ -32,12 +32,14 @@ from piezoctl.controllers.composite import make_controller  # noqa: E402
 from piezoctl.experiment.calibrate import calibrate  # noqa: E402
 from piezoctl.models.stage import VirtualStage, build_stage_physics  # noqa: E402
 from piezoctl.reference import PeriodicReference  # noqa: E402
+from piezoctl.sim.loop import closed_loop  # noqa: E402
 from piezoctl.sim.tracking import run_closed_loop, run_tracking  # noqa: E402
 from piezoctl.units import UM_PER_V  # noqa: E402
 
 OMEGA_RAD_S = 50.0
 CONTROLLER = "proposed"
 TARGET_MS = 20.0
+LOOP_GOAL_MS = 4.0        # issue 13: a 5-s proposed run through the fused loop
 REPEATS = 30
 STEP_CALLS = 20_000
 PC_SHORT_S = 0.5          # python-control: always timed over this duration
@@ -63,15 +65,29 @@ def bench_piezoctl(cfg, table):
     ref = PeriodicReference.from_config(cfg.reference, OMEGA_RAD_S)
     n = int(round(cfg.reference.duration_s / dt))
     rs = ref.sample(n, dt)
-    loops = []
+    loops, kernels, kernel_cpu = [], [], []
+    phys = build_stage_physics(cfg.stage, dt)
+    h = phys.hysteresis
     for _ in range(REPEATS):
-        stage = VirtualStage(build_stage_physics(cfg.stage, dt), seed=cfg.stage.seed)
+        stage = VirtualStage(phys, seed=cfg.stage.seed)
         ctrl = make_controller(cfg.gains[CONTROLLER], cfg.model, dt, ref.period_s, table)
         t0 = time.perf_counter()
         _, _, _, _, done = run_closed_loop(stage, ctrl, rs)
         loops.append(time.perf_counter() - t0)
         assert done == n, "fused loop diverged"
-    return {"n": n, "run_ms": _stats_ms(runs), "loop_ms": _stats_ms(loops), "mae_um": mae}
+        # The compiled kernel alone: noise drawn and outputs allocated (and touched) beforehand.
+        stage, _ = VirtualStage(phys, seed=cfg.stage.seed), ctrl.reset()
+        noise = stage.noise(n)
+        outs = [np.zeros(n) for _ in range(4)]
+        parts = np.zeros((6, n))
+        t0, c0 = time.perf_counter(), time.thread_time()
+        closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, noise,
+                    ctrl.params, ctrl.state, ctrl.memory, ctrl.table, rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad,
+                    outs[0], outs[1], outs[2], parts, outs[3])
+        kernels.append(time.perf_counter() - t0)
+        kernel_cpu.append(time.thread_time() - c0)
+    return {"n": n, "run_ms": _stats_ms(runs), "loop_ms": _stats_ms(loops), "kernel_ms": _stats_ms(kernels),
+            "kernel_cpu_ms": _stats_ms(kernel_cpu), "mae_um": mae}
 
 
 def bench_step_object(cfg, table):
@@ -249,8 +265,14 @@ def main():
     print(f"{'piezoctl run_tracking (ms)':44s} {run_min:9.2f} {run_med:9.2f} {run_p90:9.2f} {pz_ns:9.1f}")
     print(f"{'piezoctl run_closed_loop, loop only (ms)':44s} {loop_min:9.2f} {loop_med:9.2f} "
           f"{loop_p90:9.2f} {loop_med / n * 1e6:9.1f}")
+    k_min, k_med, k_p90 = pz["kernel_ms"]
+    kc_min, kc_med, _ = pz["kernel_cpu_ms"]
+    print(f"{'closed_loop kernel alone (ms)':44s} {k_min:9.2f} {k_med:9.2f} {k_p90:9.2f} {k_med / n * 1e6:9.1f}")
+    print(f"{'  same, thread CPU time (ms)':44s} {kc_min:9.2f} {kc_med:9.2f}")
     print(f"  setup + traces + metrics (median diff): {run_med - loop_med:.2f} ms")
     print(f"target: run_tracking median < {TARGET_MS:g} ms -> {'PASS' if met else 'FAIL'}")
+    loop_met = loop_med <= LOOP_GOAL_MS
+    print(f"goal (issue 13): fused loop median <= {LOOP_GOAL_MS:g} ms -> {'PASS' if loop_met else 'FAIL'}")
     print(f"CompositeController.step from Python: p50 {step_p50:.2f} us, p99 {step_p99:.2f} us "
           f"({STEP_CALLS} calls, incl. ~0.05 us clock overhead)")
     print(f"python-control {pc['nstates']} states: plant c2d(tf2ss(G), zoh) + actuator nlsys "
@@ -279,6 +301,9 @@ def main():
         "piezoctl_loop_ms_median": round(loop_med, 3), "piezoctl_loop_ms_min": round(loop_min, 3),
         "piezoctl_ns_per_step": round(pz_ns, 1), "piezoctl_loop_ns_per_step": round(loop_med / n * 1e6, 1),
         "target_ms": TARGET_MS, "target_met": bool(met),
+        "kernel_ms_median": round(k_med, 3), "kernel_ms_min": round(k_min, 3),
+        "kernel_cpu_ms_median": round(kc_med, 3),
+        "loop_goal_ms": LOOP_GOAL_MS, "loop_goal_met": bool(loop_met),
         "step_object_us_p50": round(step_p50, 3), "step_object_us_p99": round(step_p99, 3),
         "python_control_s_per_step_us": round(pc_us, 2), "python_control_run_s": round(pc_s, 3),
         "python_control_steps": pc_n, "python_control_states": pc["nstates"],

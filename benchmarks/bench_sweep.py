@@ -57,12 +57,31 @@ def single_run_s(cfg, table) -> float:
     return statistics.median(times)
 
 
+PHASES: dict = {}
+SWEEP_GOAL_S = 4.0  # issue 13: a 1 000-run summary sweep on 2 processes
+
+
 def timed_compare(cfg, out: Path, origins=None):
-    """(result, plan seconds, total wall seconds) of one compare into ``out``."""
+    """(result, plan seconds, total wall seconds) of one compare into ``out``.
+
+    Also leaves in :data:`PHASES` when the runs were submitted, when the first and the
+    last finished (s from the start), from run_compare's progress callback.
+    """
+    PHASES.clear()
+
+    def progress(done: int, total: int) -> None:
+        now = time.perf_counter() - t0
+        if done == 0:
+            PHASES["submitted_s"] = now
+        elif "first_s" not in PHASES:
+            PHASES["first_s"] = now
+        if done == total:
+            PHASES["last_s"] = now
+
     t0 = time.perf_counter()
     plan = prepare(cfg, origins)
     t_plan = time.perf_counter() - t0
-    result = run_compare(cfg, out, plan=plan)
+    result = run_compare(cfg, out, plan=plan, progress=progress)
     return result, t_plan, time.perf_counter() - t0
 
 
@@ -88,6 +107,7 @@ def report(base, t1: float, workers: int, tmp: Path) -> None:
                                       sets=(f"proposed.kp={SWEEP_KP}", f"proposed.k1={SWEEP_K1}"))
     sweep, sweep_plan_s, sweep_s = timed_compare(sweep_cfg, tmp / "sweep", origins)
     assert len(sweep.rows) == 1000 and sweep.computed == 1000
+    ph = dict(PHASES)
     again, _, again_s = timed_compare(sweep_cfg, tmp / "sweep", origins)
     assert again.computed == 0 and again.reused == 1000
 
@@ -100,6 +120,10 @@ def report(base, t1: float, workers: int, tmp: Path) -> None:
         ("1000-run sweep, summaries", f"{sweep_s:.2f} s", f"{1000 / sweep_s:.1f}",
          f"{100 * eff(1000, sweep_s):.0f} %"),
         ("  of which planning + validation", f"{sweep_plan_s:.2f} s", "", ""),
+        ("  pool start + tables until submitted", f"{ph['submitted_s'] - sweep_plan_s:.2f} s", "", ""),
+        ("  until the first chunk is back", f"{ph['first_s'] - ph['submitted_s']:.2f} s", "", ""),
+        ("  first to last chunk", f"{ph['last_s'] - ph['first_s']:.2f} s", "", ""),
+        ("  parts flushed, traces.h5 + tables", f"{sweep_s - ph['last_s']:.2f} s", "", ""),
         ("same sweep again (all reused)", f"{again_s:.2f} s", "", ""),
     ]
     print(f"piezoctl compare on {workers} local worker processes (OPENBLAS_NUM_THREADS=1)")
@@ -107,6 +131,8 @@ def report(base, t1: float, workers: int, tmp: Path) -> None:
     for name, wall, rate, e in rows:
         print(f"{name:40s} {wall:>10s} {rate:>8s} {e:>11s}")
     failed = len(sweep.failed)
+    goal_met = sweep_s <= SWEEP_GOAL_S
+    print(f"goal (issue 13): 1000-run summary sweep <= {SWEEP_GOAL_S:g} s -> {'PASS' if goal_met else 'FAIL'}")
     print(f"sweep: {failed} failed runs; MAE {min(r['mae_um'] for r in sweep.rows if r['mae_um'] is not None):.4f}"
           f"..{max(r['mae_um'] for r in sweep.rows if r['mae_um'] is not None):.4f} µm")
     print(json.dumps({
@@ -116,6 +142,9 @@ def report(base, t1: float, workers: int, tmp: Path) -> None:
         "sweep_runs": 1000, "sweep_s": round(sweep_s, 3), "sweep_runs_per_s": round(1000 / sweep_s, 1),
         "sweep_efficiency": round(eff(1000, sweep_s), 3), "sweep_plan_s": round(sweep_plan_s, 3),
         "sweep_rerun_s": round(again_s, 3), "sweep_failed": failed,
+        "sweep_runs_phase_s": round(ph["last_s"] - ph["first_s"], 3),
+        "sweep_finish_s": round(sweep_s - ph["last_s"], 3),
+        "sweep_goal_s": SWEEP_GOAL_S, "sweep_goal_met": bool(goal_met),
     }))
 
 

@@ -165,36 +165,36 @@ class PartStore:
             path = self.parts / f"{key}.json"
             if not path.exists():
                 continue
-            why = self._check(key, path)
+            why, summary = self._check(key, path)
             if why:
                 self.damaged.append(f"{path}: {why}")
                 for p in (path, self.parts / f"{key}.h5"):
                     p.unlink(missing_ok=True)
                 continue
-            out[key] = json.loads(path.read_text())
+            out[key] = summary
         return out
 
-    def _check(self, key: str, path: Path) -> str:
-        """Why the part ``key`` is damaged, or '' when it is whole."""
+    def _check(self, key: str, path: Path) -> tuple[str, dict]:
+        """``(why, summary)``: why the part ``key`` is damaged ('' when it is whole) and its summary as read."""
         try:
             summary = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
-            return f"unreadable ({type(exc).__name__})"
+            return f"unreadable ({type(exc).__name__})", {}
         if not isinstance(summary, dict):
-            return f"not a JSON object (a {type(summary).__name__})"
+            return f"not a JSON object (a {type(summary).__name__})", {}
         if summary.get("key") != key:
-            return f"holds key {str(summary.get('key'))[:40]!r}, not {key!r}"
+            return f"holds key {str(summary.get('key'))[:40]!r}, not {key!r}", summary
         if summary.get(SUMMARY_DIGEST) != _summary_digest(summary):
-            return "summary checksum mismatch"
+            return "summary checksum mismatch", summary
         if summary.get("traces"):
             h5 = self.parts / f"{key}.h5"
             try:
                 digest = hashlib.sha256(h5.read_bytes()).hexdigest()
             except OSError as exc:
-                return f"its traces {h5.name} are unreadable ({exc.strerror or exc})"
+                return f"its traces {h5.name} are unreadable ({exc.strerror or exc})", summary
             if digest != summary.get(H5_DIGEST):
-                return f"its traces {h5.name} fail their checksum"
-        return ""
+                return f"its traces {h5.name} fail their checksum", summary
+        return "", summary
 
     def write(self, summary: dict, h5: bytes | None) -> None:
         """Record one finished run: its traces first (if any), then its summary.
@@ -220,8 +220,7 @@ class PartStore:
                     if h5 is not None:
                         atomic_write(self.parts / f"{key}.h5", h5)
                         record[H5_DIGEST] = hashlib.sha256(h5).hexdigest()
-                    record[SUMMARY_DIGEST] = _summary_digest(record)
-                    atomic_write(self.parts / f"{key}.json", json_text(record))
+                    atomic_write(self.parts / f"{key}.json", _with_digest(record))
             except BaseException as exc:  # noqa: BLE001  (raised again by flush)
                 self._error = exc
             finally:
@@ -259,6 +258,23 @@ class PartStore:
                 _reattach_scale(runs[s["group"]])
                 n += 1
         return n
+
+
+def _with_digest(record: dict) -> str:
+    """``json_text`` of ``record`` with :data:`SUMMARY_DIGEST` added last, the body encoded once.
+
+    The digest is that of the text without it (:func:`_summary_digest`); the field is then
+    spliced in before the closing brace, where ``json_text`` of the record with the field
+    appended puts it (the encoder is the pure-Python one with ``indent``: once, not twice).
+    Sets ``record[SUMMARY_DIGEST]``.
+    """
+    record.pop(SUMMARY_DIGEST, None)
+    body = json_text(record)
+    digest = hashlib.sha256(body.encode()).hexdigest()
+    record[SUMMARY_DIGEST] = digest
+    if not body.endswith("\n}\n"):  # an empty record: no splice point (never a real summary)
+        return json_text(record)
+    return f'{body[:-3]},\n {json.dumps(SUMMARY_DIGEST)}: "{digest}"\n}}\n'
 
 
 def _summary_digest(summary: dict) -> str:
