@@ -2,10 +2,13 @@
 
 This is the product's inner loop.  It calls the same numba kernels as the
 step objects (:class:`~piezoctl.controllers.composite.CompositeController`,
-:class:`~piezoctl.models.stage.VirtualStage`), so a simulation and a
-sample-by-sample session compute the same numbers; compiling the loop as a
-whole removes the Python call overhead: `make bench` measures about 0.12 µs a
-step for the loop, against 0.65 µs for one call of the step object alone.
+:class:`~piezoctl.models.stage.VirtualStage`): the laws ``composite_law`` /
+``pid_law`` that their ``composite_step`` / ``pid_step`` wrap, and the stage's
+``stage_measure`` / ``stage_apply_drift``, so a simulation and a sample-by-sample
+session compute the same numbers (tests/test_closed_loop.py checks it bit for
+bit, tests/test_kernel_reference.py against a plain-Python chain).  Compiling the
+loop as a whole removes the Python call overhead: `make bench` measures under
+0.1 µs a step for the loop, against 0.65 µs for one call of the step object alone.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -182,7 +183,7 @@ class _Run:
     ref: PeriodicReference
     rs: ReferenceSamples
     stage: VirtualStage
-    ctrl: object
+    ctrl: Any  # a controller with the fused loop's fields (kernel_id, params, state, memory, table)
 
 
 def _set_up(cfg: Config, controller: str, omega_rad_s: float, hysteresis: StaticHysteresis | None,
