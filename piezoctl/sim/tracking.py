@@ -164,7 +164,8 @@ def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples, x_true: np.
     x, u, ua = np.empty(n), np.empty(n), np.empty(n)
     parts = np.empty((len(PARTS), n))
     xt = np.empty(n) if x_true is None else x_true
-    done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, stage.noise(n),
+    noise = stage.noise(n, shared=True)  # only read by the loop: no copy of a kept draw
+    done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, noise,
                        ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
                        rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts, xt)
     if done < n:
