@@ -20,6 +20,8 @@ the closed loop of :mod:`piezoctl.sim.loop` compiles as a whole.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,7 +149,14 @@ def quantize(v, lsb, lo, hi):
     elif v > hi:
         v = hi
     if lsb > 0.0:
-        v = lo + np.floor((v - lo) / lsb + 0.5) * lsb
+        # The code floor((v - lo)/lsb + 0.5), with the division (on the loop's critical path) replaced by a
+        # product where that cannot change the code: the two quotients differ by < 1e-8 codes for up to
+        # 2^26 codes, so a rounded value farther than 1e-6 from a code boundary floors the same.
+        t = (v - lo) * (1.0 / lsb) + 0.5
+        c = np.floor(t)
+        if t - c < 1e-6 or t - c > 1.0 - 1e-6 or t > 6.7e7:
+            c = np.floor((v - lo) / lsb + 0.5)  # near a boundary: the exact quotient decides
+        v = lo + c * lsb
         if v > hi:
             v = hi
     return v
@@ -168,13 +177,29 @@ def stage_apply(p, xv, play, weights, thresholds, u_cmd, t):
     returns the voltage that reached the amplifier input after the DAC and
     the clamp.
     """
+    return stage_apply_drift(p, xv, play, weights, thresholds, u_cmd, drift_term(p, t))
+
+
+@njit(cache=True, inline="always")
+def drift_term(p, t):
+    """The varying part ``d1 sin(ω_d t)`` of the drift d(t) of eq 60 at time ``t`` (s), sensor V/s^2."""
+    return p[P_D1] * np.sin(p[P_DW] * t)
+
+
+@njit(cache=True, inline="always")
+def stage_apply_drift(p, xv, play, weights, thresholds, u_cmd, drift):
+    """:func:`stage_apply` with the drift's varying part already evaluated: ``drift`` = :func:`drift_term`.
+
+    It depends on time alone, so the fused loop evaluates it for every sample
+    in a pass of its own (same values), off the per-sample chain.
+    """
     u = quantize(u_cmd, p[P_DAC_LSB], p[P_DAC_LO], p[P_DAC_HI])
     if u < p[P_AMP_LO]:
         u = p[P_AMP_LO]
     elif u > p[P_AMP_HI]:
         u = p[P_AMP_HI]
     g = play_step(p[P_W0], weights, thresholds, play, u)  # Γ[u]: b Γ[u] = b u + h(x, t) of eq 3
-    w = p[P_B] * g + p[P_D0] + p[P_D1] * np.sin(p[P_DW] * t)  # eq 3's right side; d(t) of eq 60
+    w = p[P_B] * g + p[P_D0] + drift  # eq 3's right side; d(t) = d0 + d1 sin(ω_d t) of eq 60
     x, v = xv[0], xv[1]
     # eq 3 over one sample, w held: [x, x']_{k+1} = Φ [x, x']_k + Γ w (exact ZOH of eq 3; cf. eq 8).
     xv[0] = p[P_PHI00] * x + p[P_PHI01] * v + p[P_G0] * w
@@ -197,6 +222,14 @@ def run_open_loop(p, weights, thresholds, xv, play, u_cmd, noise, t0, y_out, u_o
     for k in range(u_cmd.size):
         y_out[k] = stage_measure(p, xv, noise[k])
         u_out[k] = stage_apply(p, xv, play, weights, thresholds, u_cmd[k], t0 + k * dt)
+
+
+#: First noise draws after seeding, ``(seed, n, noise_v) -> (noise V, generator state after)``, most recent
+#: last; only draws of at least _FIRST_NOISE_MIN samples (whole runs), so a few MB at most.
+_FIRST_NOISE: OrderedDict = OrderedDict()
+_FIRST_NOISE_KEPT = 4
+_FIRST_NOISE_MIN = 1000
+_FIRST_NOISE_LOCK = threading.Lock()
 
 
 class VirtualStage:
@@ -231,17 +264,42 @@ class VirtualStage:
         self.play = np.zeros(self.physics.hysteresis.n)
         self.k = 0
         self.rng = np.random.default_rng(self.seed)
+        self._fresh_rng = True  # nothing drawn since seeding: the first draw may come from _FIRST_NOISE
 
     @property
     def t_s(self) -> float:
         """Time of the current sample, s."""
         return self.k * self.physics.dt_s
 
-    def noise(self, n: int) -> np.ndarray:
-        """Draw the next ``n`` sensor-noise samples (V) from this stage's generator."""
+    def noise(self, n: int, shared: bool = False) -> np.ndarray:
+        """Draw the next ``n`` sensor-noise samples (V) from this stage's generator.
+
+        ``shared=True`` may return an array kept for later stages of the same seed
+        (the first draw after seeding), which the caller must only read.
+        """
         if self.physics.noise_v == 0.0:
             return np.zeros(n)
-        return self.rng.standard_normal(n) * self.physics.noise_v
+        if not self._fresh_rng or n < _FIRST_NOISE_MIN:
+            self._fresh_rng = False
+            return self.rng.standard_normal(n) * self.physics.noise_v
+        # The first draw after seeding depends on (seed, n, noise_v) alone: a sweep draws the same one for
+        # every run.  Keep it with the generator's state after it, and hand out a copy.
+        self._fresh_rng = False
+        key = (self.seed, int(n), float(self.physics.noise_v))
+        with _FIRST_NOISE_LOCK:
+            hit = _FIRST_NOISE.get(key)
+            if hit is not None:
+                _FIRST_NOISE.move_to_end(key)
+        if hit is None:
+            drawn = self.rng.standard_normal(n) * self.physics.noise_v
+            hit = (drawn, self.rng.bit_generator.state)
+            with _FIRST_NOISE_LOCK:
+                _FIRST_NOISE[key] = hit
+                while len(_FIRST_NOISE) > _FIRST_NOISE_KEPT:
+                    _FIRST_NOISE.popitem(last=False)
+        else:
+            self.rng.bit_generator.state = hit[1]
+        return hit[0] if shared else hit[0].copy()
 
     def read_v(self) -> float:
         """ADC reading of the position now, sensor V."""

@@ -2,21 +2,25 @@
 
 This is the product's inner loop.  It calls the same numba kernels as the
 step objects (:class:`~piezoctl.controllers.composite.CompositeController`,
-:class:`~piezoctl.models.stage.VirtualStage`), so a simulation and a
-sample-by-sample session compute the same numbers; compiling the loop as a
-whole removes the Python call overhead: `make bench` measures about 0.12 µs a
-step for the loop, against 0.65 µs for one call of the step object alone.
+:class:`~piezoctl.models.stage.VirtualStage`): the laws ``composite_law`` /
+``pid_law`` that their ``composite_step`` / ``pid_step`` wrap, and the stage's
+``stage_measure`` / ``stage_apply_drift``, so a simulation and a sample-by-sample
+session compute the same numbers (tests/test_closed_loop.py checks it bit for
+bit, tests/test_kernel_reference.py against a plain-Python chain).  Compiling the
+loop as a whole removes the Python call overhead: `make bench` measures under
+0.1 µs a step for the loop, against 0.65 µs for one call of the step object alone.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from piezoctl.controllers.law import composite_step
-from piezoctl.controllers.pid import pid_step
+from piezoctl.controllers.law import PARTS, composite_law, composite_step  # noqa: F401  (composite_step: the step kernel)
+from piezoctl.controllers.pid import pid_law, pid_step  # noqa: F401  (pid_step: the step kernel)
 from piezoctl.controllers.protocol import KERNEL_COMPOSITE, KERNEL_PID  # noqa: F401  (kernel_id values)
 from piezoctl.jit import njit
-from piezoctl.models.stage import P_DT, stage_apply, stage_measure
+from piezoctl.models.stage import P_DT, drift_term, stage_apply_drift, stage_measure
+from piezoctl.models.static import phase_lookup
 
 # Controller kernels by ``kernel_id`` (defined once, in controllers.protocol).  An integer switch,
 # not a function-typed argument: numba's on-disk cache index cannot hold function types safely.
@@ -44,24 +48,44 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
     and the controller parts ``parts_out[:, k]``, and the true (noise-free,
     unquantised) position ``xt_out[k]`` (sensor V) that reading was taken of.  Returns the number of
     samples completed; fewer than ``xd.size`` means the run diverged (a
-    non-finite u or a position beyond :data:`DIVERGED_V`).
+    non-finite u or a position beyond :data:`DIVERGED_V`); the outputs from that
+    sample on are then unspecified (``u_out`` and ``ua_out`` serve as scratch).
     """
+    n = xd.size
     dt = sp[P_DT]
-    parts = np.zeros(parts_out.shape[0])
-    for k in range(xd.size):
+    # What depends on time alone is evaluated for every sample first (the same calls on the same values
+    # as inside the step): the drift's sine and, for the composite law, the hysteresis table read.  The
+    # per-sample chain below is then the one a sample truly needs: x -> y -> u -> Γ[u] -> x.  They are
+    # kept in ua_out and u_out, whose sample k is written only after it was read at step k: no array to
+    # allocate (a fresh one costs a page fault per 4 KiB on first touch).
+    drift = ua_out
+    for k in range(n):
+        drift[k] = drift_term(sp, k * dt)
+    pid = kernel_id == KERNEL_PID
+    h1 = u_out
+    if not pid:
+        for k in range(n):
+            h1[k] = phase_lookup(table, phase[k])
+    six = parts_out.shape[0] >= len(PARTS)  # (6, K) as documented; never written out of bounds
+    for k in range(n):
         y = stage_measure(sp, xv, noise[k])
         xt = xv[0]
-        if kernel_id == KERNEL_PID:
-            u = pid_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+        if pid:
+            u, p0, p1, p2, p3, p4, p5 = pid_law(cp, cs, y, xd[k])
         else:
-            u = composite_step(cp, cs, mem, table, y, xd[k], dxd[k], ddxd[k], phase[k], parts)
+            u, p0, p1, p2, p3, p4, p5 = composite_law(cp, cs, mem, h1[k], y, xd[k], dxd[k], ddxd[k])
         if not np.isfinite(u) or abs(xv[0]) > DIVERGED_V:
             return k
-        ua = stage_apply(sp, xv, play, weights, thresholds, u, k * dt)
+        ua = stage_apply_drift(sp, xv, play, weights, thresholds, u, drift[k])
         x_out[k] = y
         xt_out[k] = xt
         u_out[k] = u
         ua_out[k] = ua
-        for j in range(parts.size):
-            parts_out[j, k] = parts[j]
-    return xd.size
+        if six:  # the parts in PARTS order: u1, u2, u3, d̂, f̂, r
+            parts_out[0, k] = p0
+            parts_out[1, k] = p1
+            parts_out[2, k] = p2
+            parts_out[3, k] = p3
+            parts_out[4, k] = p4
+            parts_out[5, k] = p5
+    return n
