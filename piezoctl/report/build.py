@@ -27,13 +27,12 @@ from piezoctl.report import figures_tracking as ft
 from piezoctl.report.html import FigureEntry, render_page
 from piezoctl.report.loaders import RunFolder, grid_runs, load_run_folder
 from piezoctl.report.openloop import calibration_open_loop, config_from_text, open_loops
-from piezoctl.report.style import display_name, set_omegas
+from piezoctl.report.style import DPI, display_name, set_omegas
 
 FORMATS = ("png", "svg", "pdf")
-DPI = 120  # 1200 px across the widest figure: crisp on screen, a third fewer pixels to draw than 150
 MIME = {"png": "image/png", "svg": "image/svg+xml"}
 #: zlib level 3 instead of 6: a third of the encoding time for ~10 % larger files.
-SAVE_OPTIONS = {"png": {"pil_kwargs": {"compress_level": 3}}}
+PNG_COMPRESS_LEVEL = 3
 
 
 @dataclass
@@ -177,16 +176,39 @@ def _dataset_names(run) -> set:
         return set(f["runs"][run.name])
 
 
+def png_bytes(fig) -> bytes:
+    """``fig`` drawn by Agg at its own dpi, as a PNG file's bytes.
+
+    The pixels are those ``savefig`` writes; Pillow encodes them from the
+    canvas's buffer directly so that an opaque figure (alpha 255 in every
+    pixel, as the report's white figures are) is stored as RGB: a quarter
+    fewer bytes to filter and compress than matplotlib's RGBA, the same image.
+    """
+    import numpy as np
+    from matplotlib import __version__ as mpl_version
+    from PIL import Image, PngImagePlugin
+
+    from piezoctl import __version__
+
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())
+    image = Image.fromarray(np.ascontiguousarray(rgba[..., :3]) if np.all(rgba[..., 3] == 255) else rgba)
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"piezoctl {__version__} (matplotlib {mpl_version})")
+    buf = io.BytesIO()
+    image.save(buf, format="png", compress_level=PNG_COMPRESS_LEVEL, dpi=(fig.dpi, fig.dpi), pnginfo=info)
+    return buf.getvalue()
+
+
 def _encode(fig, fmt: str, path: Path) -> str:
     """Save ``fig`` to ``path`` and return a data URI for the page (PNG for a PDF)."""
-    fig.savefig(path, format=fmt, dpi=DPI, **SAVE_OPTIONS.get(fmt, {}))
-    if fmt in MIME:
-        data, mime = path.read_bytes(), MIME[fmt]
+    if fmt == "png":
+        data = png_bytes(fig)
+        path.write_bytes(data)
     else:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=DPI)
-        data, mime = buf.getvalue(), "image/png"
-    return f"data:{mime};base64," + base64.b64encode(data).decode("ascii")
+        fig.savefig(path, format=fmt, dpi=DPI)
+        data = path.read_bytes() if fmt in MIME else png_bytes(fig)
+    return f"data:{MIME.get(fmt, 'image/png')};base64," + base64.b64encode(data).decode("ascii")
 
 
 #: The plan being drawn.  A forked worker inherits it (figures are closures over loaded data,

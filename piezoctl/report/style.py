@@ -16,10 +16,19 @@ from matplotlib.figure import Figure
 
 from piezoctl.paper import PAPER_NAMES as NAMES
 
-#: rcParams for every report figure: 9-10 pt text at print size, 1.2 pt lines.
+#: Resolution of every report figure, dots per inch: 1200 px across the widest one, crisp on screen and a
+#: third fewer pixels to draw than 150.  Figures are made at it, so the legend placement measures the text
+#: the saved image shows (and matplotlib's text-metrics cache serves the final drawing).
+DPI = 120
+
+#: rcParams for every report figure: 9-10 pt text at print size, 1.2 pt lines.  Titles sit at the top of
+#: their axes (``axes.titley``) instead of above whatever is drawn there, found by measuring every tick
+#: label of the axes at every draw: nothing is drawn above the report's axes, and that search cost ~15 %
+#: of the drawing time.
 STYLE = {
     "font.size": 10.0,
     "axes.titlesize": 10.5,
+    "axes.titley": 1.0,
     "axes.labelsize": 10.0,
     "xtick.labelsize": 9.0,
     "ytick.labelsize": 9.0,
@@ -100,13 +109,13 @@ def styled(func):
 
 def new_figure(width_in: float = 7.5, height_in: float = 5.5, *, left_in: float = 0.85, right_in: float = 0.2,
                top_in: float = 0.35, bottom_in: float = 0.55, hspace: float = 0.12, wspace: float = 0.3) -> Figure:
-    """A Figure on an Agg canvas, size and margins in inches.
+    """A Figure on an Agg canvas at :data:`DPI`, size and margins in inches.
 
     The margins are fixed rather than computed by a layout engine: constrained
     layout costs a second drawing pass per figure, half the report's time.
     ``hspace`` and ``wspace`` are fractions of the mean axes height and width.
     """
-    fig = Figure(figsize=(width_in, height_in))
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI)
     FigureCanvasAgg(fig)
     fig.subplots_adjust(left=left_in / width_in, right=1.0 - right_in / width_in, bottom=bottom_in / height_in,
                         top=1.0 - top_in / height_in, hspace=hspace, wspace=wspace)
@@ -184,18 +193,19 @@ def place_legend(ax, *, raise_top: bool = True, **kwargs):
     leg = ax.legend(loc="upper right", **kwargs)
     ext = leg.get_window_extent(renderer)
     pad = leg.borderaxespad * renderer.points_to_pixels(leg._fontsize)
-    leg.remove()
     for attempt in range(4 if raise_top else 1):
         ax.get_xlim(), ax.get_ylim()  # settle autoscaling and the aspect before reading positions
         ax.apply_aspect()
         points = _data_points(ax)
         for loc in _CORNERS:
             if _count_inside(points, _corner_box(ax, loc, ext.width, ext.height, pad)) == 0:
-                return ax.legend(loc=loc, **kwargs)
+                leg.set_loc(loc)  # the legend measured: moved, not made again (a legend costs ~4 ms to build)
+                return leg
         if attempt < 3 and raise_top:
             lo, hi = ax.get_ylim()
             if ax.get_yscale() == "log":
                 ax.set_ylim(lo, hi * (hi / lo) ** 0.25)
             else:
                 ax.set_ylim(lo, hi + 0.25 * (hi - lo))
+    leg.remove()
     return ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
