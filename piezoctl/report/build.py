@@ -15,6 +15,7 @@ import gc
 import io
 import os
 import shutil
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -26,7 +27,7 @@ from piezoctl.report import figures_model as fm
 from piezoctl.report import figures_tracking as ft
 from piezoctl.report.html import FigureEntry, render_page
 from piezoctl.report.loaders import RunFolder, grid_runs, load_run_folder
-from piezoctl.report.openloop import calibration_open_loop, config_from_text, open_loops
+from piezoctl.report.openloop import DeferredOpenLoops, calibration_open_loop, config_from_text
 from piezoctl.report.style import DPI, display_name, set_omegas
 
 FORMATS = ("png", "svg", "pdf")
@@ -43,6 +44,10 @@ class PlannedFigure:
     name: str
     caption: str
     make: Callable[[], Any]
+    #: Drawn in the planning process, never on a worker: it runs the simulator's kernels (the open loops, eq
+    #: 6's look-up), which cost a start (~0.6 s, numba's first dispatch) that process then pays once, while the
+    #: workers draw the runs, instead of every worker paying it.
+    local: bool = False
 
 
 def _slug(x: float) -> str:
@@ -75,11 +80,10 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
     cfg, cfg_problem = config_from_text(rf.config_yaml)
     omegas = _omegas(rf, cfg)
     _plan_identification(rf, plan)
-    loops: dict = {}
+    loops = None
     if rf.hysteresis is not None or rf.runs:
-        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device_simulated, cfg_problem)
-        notes.append(note)
-    shown = set(omegas) | set(loops)
+        loops = DeferredOpenLoops(cfg, omegas, rf.hysteresis, rf.device_simulated, cfg_problem, notes)
+    shown = set(omegas)
     if rf.hysteresis is not None:
         shown |= _plan_calibration(rf, cfg, omegas, loops, plan)
     grid = grid_runs(rf.runs)
@@ -106,31 +110,33 @@ def _plan_identification(rf: RunFolder, plan: list[PlannedFigure]) -> None:
                                   lambda: fm.identify_traces_figure(rf.identify_traces)))
 
 
-def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: dict, plan: list[PlannedFigure]) -> set:
+def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: DeferredOpenLoops | None,
+                      plan: list[PlannedFigure]) -> set:
     """The calibration's figures; returns the ω (rad/s) they show."""
     h = rf.hysteresis
-    assert h is not None
+    assert h is not None and loops is not None
     cal = calibration_open_loop(h)
-    extra = []
-    if cfg is not None and rf.device_simulated:
+    simulated = cfg is not None and rf.device_simulated
+    slow = [0.5 * h.omega_rad_s] + ([h.omega_rad_s] if cal is None else []) if simulated else []
+
+    def calibration_loops():
         from piezoctl.report.openloop import simulate_open_loop
 
-        extra = [simulate_open_loop(cfg, 0.5 * h.omega_rad_s, h.attrs)]
-        if cal is None:
-            extra.append(simulate_open_loop(cfg, h.omega_rad_s, h.attrs))
-    slow_and_run = extra + [lp for lp in loops.values() if lp.source != "calibration loop"]
-    if cal is not None or slow_and_run:
+        extra = [simulate_open_loop(cfg, w, h.attrs) for w in slow]
+        run = [lp for lp in loops.get().values() if lp.source != "calibration loop"]
+        return fm.calibration_loops_figure(cal, extra + run)
+
+    if cal is not None or simulated:  # simulated: the slow loops at least
         plan.append(PlannedFigure(
             "Calibration", "hysteresis-loops",
             "Open-loop hysteresis loops, input against output (Fig 1-2 style): slow loops coincide (static "
-            "hysteresis); faster ones widen with the dynamics.",
-            lambda: fm.calibration_loops_figure(cal, slow_and_run)))
+            "hysteresis); faster ones widen with the dynamics.", calibration_loops, local=True))
     ws = sorted({h.omega_rad_s, *omegas})
     plan.append(PlannedFigure(
         "Calibration", "static-hysteresis",
         f"Periodic static hysteresis function H of eq (6) at ω = {', '.join(f'{w:g}' for w in ws)} rad/s (Fig 3).",
-        lambda: fm.static_hysteresis_figure(h, ws)))
-    return set(ws) | {lp.omega_rad_s for lp in slow_and_run}
+        lambda: fm.static_hysteresis_figure(h, ws), local=True))
+    return set(ws) | set(slow)
 
 
 def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
@@ -148,7 +154,11 @@ def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
                                       partial(ft.timing_figure, r)))
 
 
-def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> None:
+def _loops_figure(loops: DeferredOpenLoops | None, omega_rad_s: float, closed):
+    return ft.loops_figure(loops.get().get(omega_rad_s) if loops is not None else None, closed)
+
+
+def _plan_comparisons(grid: list, loops: DeferredOpenLoops | None, plan: list[PlannedFigure]) -> None:
     by_w: dict[float, list] = {}
     for r in grid:
         by_w.setdefault(r.omega_rad_s, []).append(r)
@@ -162,18 +172,15 @@ def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> Non
         closed = next((r for r in rs if r.controller == "proposed"), None)
         if closed is None:
             closed = min(rs, key=lambda r: r.metric("mae_um") or float("inf"))
-        ol = loops.get(w)
         plan.append(PlannedFigure(
             "Hysteresis compensation", f"loops-w{_slug(w)}",
             f"Hysteresis loops at {w:g} rad/s, open loop and closed loop with {display_name(closed.controller)} "
-            "(Fig 16-18).", partial(ft.loops_figure, ol, closed)))
+            "(Fig 16-18).", partial(_loops_figure, loops, w, closed), local=True))
 
 
 def _dataset_names(run) -> set:
-    import h5py
-
-    with h5py.File(run.path, "r") as f:
-        return set(f["runs"][run.name])
+    """The run's datasets, as listed when the folder was loaded (nothing is read)."""
+    return set(run.traces)
 
 
 def png_bytes(fig) -> bytes:
@@ -247,25 +254,67 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
     return index, uri
 
 
+class _Tally:
+    """``progress(done, total)`` over figures finished in this process and on the workers (thread-safe)."""
+
+    def __init__(self, total: int, progress: Callable[[int, int], None] | None) -> None:
+        self.total, self.progress, self.done = total, progress, 0
+        self.lock = threading.Lock()
+        if progress:
+            progress(0, total)
+
+    def tick(self) -> None:
+        with self.lock:
+            self.done += 1
+            if self.progress:
+                self.progress(self.done, self.total)
+
+
+def _collect(results, uris: list[str], tally: _Tally, errors: list[BaseException]) -> None:
+    """Store the workers' data URIs as they arrive (run in a thread while this process draws its own)."""
+    try:
+        for i, uri in results:
+            uris[i] = uri
+            tally.tick()
+    except BaseException as exc:  # noqa: BLE001  (re-raised by the main thread)
+        errors.append(exc)
+
+
 def _draw_all(plan: list[PlannedFigure], fmt: str, stage: Path, make_pool: Callable[[], Any] | None,
               progress: Callable[[int, int], None] | None) -> list[str]:
-    """Data URIs of every planned figure, in plan order, drawn on a pool when one is worth it."""
+    """Data URIs of every planned figure, in plan order.
+
+    With a pool (when at least :data:`POOL_FROM_FIGURES` figures can go to
+    it), the workers draw every figure not marked ``local`` while this process
+    draws the local ones (simulating the open loops they need) and a thread
+    collects the workers' results; without one, all are drawn here in order.
+    """
     _PLAN[:] = plan
     gc.freeze()  # the loaded data and modules: never scanned again, never copied into forked workers by it
     uris = [""] * len(plan)
-    tasks = [(i, fmt, str(stage)) for i in range(len(plan))]
-    pool = make_pool() if make_pool is not None and len(plan) >= POOL_FROM_FIGURES else None
+    remote = [i for i, p in enumerate(plan) if not p.local]
+    pool = make_pool() if make_pool is not None and len(remote) >= POOL_FROM_FIGURES else None
+    here = [i for i, p in enumerate(plan) if pool is None or p.local]
+    tally = _Tally(len(plan), progress)
+    errors: list[BaseException] = []
+    collector = None
     try:
-        results = pool.map_unordered(render_figure, tasks) if pool is not None else (render_figure(*t) for t in tasks)
-        if progress:
-            progress(0, len(plan))
-        for n, (i, uri) in enumerate(results, 1):
-            uris[i] = uri
-            if progress:
-                progress(n, len(plan))
+        if pool is not None:
+            results = pool.map_unordered(render_figure, [(i, fmt, str(stage)) for i in remote])  # forks here
+            collector = threading.Thread(target=_collect, args=(results, uris, tally, errors), daemon=True)
+            collector.start()
+        for i in here:
+            uris[i] = render_figure(i, fmt, str(stage))[1]
+            tally.tick()
+        if collector is not None:
+            collector.join()
+            if errors:
+                raise errors[0]
     finally:
         if pool is not None:
             pool.close()
+        if collector is not None:
+            collector.join()
         _PLAN.clear()
         gc.unfreeze()
     return uris

@@ -5,12 +5,14 @@ identify), ``hysteresis.h5`` (calibrate, and beside tracking runs),
 ``frf.h5`` and ``model.yaml`` (identify), ``mae.json`` (compare) and
 ``config.yaml``.  :func:`load_run_folder` reads what is there and nothing
 else; the traces of a tracking run are read only when a figure asks for them,
-so a sweep of hundreds of runs costs one pass over the attributes.
+one dataset at a time (:class:`Traces`), so a sweep of hundreds of runs costs
+one pass over the attributes and a figure reads only what it draws.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +41,60 @@ def _attrs(obj) -> dict:
     return {k: _py(v) for k, v in obj.attrs.items()}
 
 
+def _dataset_names(group) -> tuple[str, ...]:
+    """Names of the datasets (not subgroups) in an HDF5 group, without reading them."""
+    return tuple(k for k in group if group.get(k, getclass=True) is h5py.Dataset)
+
+
+class Traces(Mapping):
+    """The datasets of one run group by name, each read from the file when first used, then kept.
+
+    A figure reads only what it draws (a comparison needs ``t``, ``x_d``,
+    ``x``, ``e`` of each run, not its seven other traces); ``name in traces``
+    and iteration read nothing.  ``e`` is ``x - x_d`` where the file has no
+    ``e``.
+
+    Parameters
+    ----------
+    path : Path
+        The traces.h5.
+    group : str
+        Name of the group under ``/runs``.
+    names : sequence of str
+        Its datasets.
+    """
+
+    def __init__(self, path: Path, group: str, names) -> None:
+        self.path, self.group = path, group
+        self._stored = tuple(names)
+        derived = ("e",) if "e" not in self._stored and {"x", "x_d"} <= set(self._stored) else ()
+        self._names = self._stored + derived
+        self._data: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._data:
+            if key not in self._names:
+                raise KeyError(key)
+            if key in self._stored:
+                try:
+                    with h5py.File(self.path, "r") as f:
+                        self._data[key] = f["runs"][self.group][key][()]
+                except (OSError, KeyError) as exc:
+                    raise DataError(f"{self.path}: cannot read {key!r} of run {self.group!r} ({exc})") from None
+            else:
+                self._data[key] = self["x"] - self["x_d"]
+        return self._data[key]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._names
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+
 @dataclass
 class TrackingRun:
     """One closed-loop run: a group ``/runs/<name>`` of traces.h5.
@@ -54,6 +110,9 @@ class TrackingRun:
         Group attributes (metrics ``mae_um``, ... in µm and V, gains, dt_s ...).
     path : Path
         The traces.h5 it lives in.
+    datasets : tuple of str
+        The group's datasets (listed when the file is loaded); empty: listed
+        when the traces are first used.
     """
 
     name: str
@@ -61,24 +120,26 @@ class TrackingRun:
     omega_rad_s: float
     attrs: dict
     path: Path
-    _traces: dict | None = field(default=None, repr=False)
+    datasets: tuple[str, ...] = ()
+    _traces: Traces | None = field(default=None, repr=False)
 
     @property
-    def traces(self) -> dict[str, np.ndarray]:
-        """All datasets of the group, read on first use: ``t`` (s), ``x_d``, ``x``, ``e`` (µm), ``u`` (V) ..."""
+    def traces(self) -> Traces:
+        """The group's datasets, each read on first use: ``t`` (s), ``x_d``, ``x``, ``e`` (µm), ``u`` (V) ..."""
         if self._traces is None:
-            try:
-                with h5py.File(self.path, "r") as f:
-                    g = f["runs"][self.name]
-                    self._traces = {k: g[k][()] for k in g if isinstance(g[k], h5py.Dataset)}
-            except (OSError, KeyError) as exc:
-                raise DataError(f"{self.path}: cannot read run {self.name!r} ({exc})") from None
+            names = self.datasets or self._list_datasets()
             for need in ("t", "x_d", "x"):
-                if need not in self._traces:
+                if need not in names:
                     raise DataError(f"{self.path}: run {self.name!r} has no {need} trace")
-            if "e" not in self._traces:
-                self._traces["e"] = self._traces["x"] - self._traces["x_d"]
+            self._traces = Traces(self.path, self.name, names)
         return self._traces
+
+    def _list_datasets(self) -> tuple[str, ...]:
+        try:
+            with h5py.File(self.path, "r") as f:
+                return _dataset_names(f["runs"][self.name])
+        except (OSError, KeyError) as exc:
+            raise DataError(f"{self.path}: cannot read run {self.name!r} ({exc})") from None
 
     def metric(self, key: str) -> float | None:
         """A metric attribute (``mae_um`` ...), or None if absent."""
@@ -233,7 +294,8 @@ def load_traces(path: Path) -> tuple[dict, list[TrackingRun], dict | None]:
                 w = a.get("omega_rad_s")
                 if not isinstance(w, (int, float)) or not w > 0:
                     raise DataError(f"{path}: run {name!r} has no positive omega_rad_s attribute")
-                runs.append(TrackingRun(name, str(a.get("controller", name.split("_w")[0])), float(w), a, path))
+                runs.append(TrackingRun(name, str(a.get("controller", name.split("_w")[0])), float(w), a, path,
+                                        _dataset_names(g)))
             ident = None
             if "identify" in f:
                 ident = {k: f["identify"][k][()] for k in f["identify"] if isinstance(f["identify"][k], h5py.Dataset)}

@@ -117,6 +117,10 @@ def calibration_open_loop(hyst) -> OpenLoop | None:
     return OpenLoop(hyst.omega_rad_s, u, y, "calibration loop")
 
 
+#: How :func:`open_loops` obtains the loops where the device was simulated.
+VIRTUAL_STAGE_NOTE = "open loop: the virtual stage of config.yaml driven with the calibration input at each ω"
+
+
 def open_loops(cfg, omegas, hyst, simulated: bool, cfg_problem: str | None = None) -> tuple[dict[float, OpenLoop], str]:
     """Open-loop loops at each ω: computed on the virtual stage where the device was simulated
     (``simulated``: the device's declared capability, as the run folder records it).
@@ -131,8 +135,7 @@ def open_loops(cfg, omegas, hyst, simulated: bool, cfg_problem: str | None = Non
     if cfg is not None and simulated:
         attrs = hyst.attrs if hyst is not None else None
         try:
-            return {w: simulate_open_loop(cfg, w, attrs) for w in omegas}, \
-                "open loop: the virtual stage of config.yaml driven with the calibration input at each ω"
+            return {w: simulate_open_loop(cfg, w, attrs) for w in omegas}, VIRTUAL_STAGE_NOTE
         except PiezoctlError as exc:
             note = f"open loop could not be simulated ({exc}); "
     else:
@@ -142,3 +145,39 @@ def open_loops(cfg, omegas, hyst, simulated: bool, cfg_problem: str | None = Non
         return {}, note + "no open-loop loop available (hysteresis.h5 without u_loop/y_loop)"
     note += f"open loop: the {cal.omega_rad_s:g} rad/s calibration loop of hysteresis.h5"
     return {w: cal for w in omegas}, note
+
+
+class DeferredOpenLoops:
+    """The open loops of a report (:func:`open_loops`), simulated when a figure first asks for them.
+
+    Where the device was simulated, the loops are computed on the virtual
+    stage, which costs a kernel start (~0.6 s of numba's first dispatch): the
+    figures that need them are drawn in the process that planned the report,
+    which simulates them once while workers draw the other figures
+    (:attr:`deferred`).  Elsewhere they are the calibration loop, read at once.
+
+    Parameters
+    ----------
+    cfg, omegas, hyst, simulated, cfg_problem
+        As for :func:`open_loops`.
+    notes : list of str
+        The report's notes: the way the loops were obtained is appended now
+        and corrected if the simulation fails.
+    """
+
+    def __init__(self, cfg, omegas, hyst, simulated: bool, cfg_problem: str | None, notes: list[str]) -> None:
+        self._args = (cfg, list(omegas), hyst, simulated, cfg_problem)
+        self._notes, self._index = notes, len(notes)
+        self._loops: dict[float, OpenLoop] | None = None
+        self.deferred = cfg is not None and simulated
+        if self.deferred:
+            notes.append(VIRTUAL_STAGE_NOTE)
+        else:
+            self._loops, note = open_loops(*self._args)
+            notes.append(note)
+
+    def get(self) -> dict[float, OpenLoop]:
+        """The loops by ω (rad/s), computed on first call."""
+        if self._loops is None:
+            self._loops, self._notes[self._index] = open_loops(*self._args)
+        return self._loops
