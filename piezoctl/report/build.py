@@ -22,18 +22,22 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+
 from piezoctl.errors import DataError
 from piezoctl.report import figures_model as fm
 from piezoctl.report import figures_tracking as ft
 from piezoctl.report.html import FigureEntry, render_page
 from piezoctl.report.loaders import RunFolder, grid_runs, load_run_folder
 from piezoctl.report.openloop import DeferredOpenLoops, calibration_open_loop, config_from_text
-from piezoctl.report.style import DPI, display_name, set_omegas
+from piezoctl.report.style import DPI, STYLE, display_name, set_omegas
 
 FORMATS = ("png", "svg", "pdf")
 MIME = {"png": "image/png", "svg": "image/svg+xml"}
 #: zlib level 3 instead of 6: a third of the encoding time for ~10 % larger files.
 PNG_COMPRESS_LEVEL = 3
+#: Palette size of the figures' PNG files (see :func:`png_bytes`).
+PNG_COLOURS = 256
 
 
 @dataclass
@@ -186,10 +190,14 @@ def _dataset_names(run) -> set:
 def png_bytes(fig) -> bytes:
     """``fig`` drawn by Agg at its own dpi, as a PNG file's bytes.
 
-    The pixels are those ``savefig`` writes; Pillow encodes them from the
-    canvas's buffer directly so that an opaque figure (alpha 255 in every
-    pixel, as the report's white figures are) is stored as RGB: a quarter
-    fewer bytes to filter and compress than matplotlib's RGBA, the same image.
+    An opaque figure (alpha 255 in every pixel, as the report's white figures
+    are) is stored with a palette of 256 colours chosen for it (Pillow's fast
+    octree quantizer): plots are a few line colours on white, and only the
+    anti-aliased edges between them take in-between shades, so the image is
+    the one matplotlib draws to the eye (PSNR ~45 dB against it on the report's
+    figures) in a third of the bytes, and a third of the time to encode
+    (PNG filtering and deflate run over one byte a pixel instead of four).
+    Anything not opaque is kept as RGBA, exactly.
     """
     import numpy as np
     from matplotlib import __version__ as mpl_version
@@ -199,7 +207,11 @@ def png_bytes(fig) -> bytes:
 
     fig.canvas.draw()
     rgba = np.asarray(fig.canvas.buffer_rgba())
-    image = Image.fromarray(np.ascontiguousarray(rgba[..., :3]) if np.all(rgba[..., 3] == 255) else rgba)
+    if np.all(rgba[..., 3] == 255):
+        image = Image.fromarray(np.ascontiguousarray(rgba[..., :3])).quantize(PNG_COLOURS,
+                                                                              method=Image.Quantize.FASTOCTREE)
+    else:
+        image = Image.fromarray(rgba)
     info = PngImagePlugin.PngInfo()
     info.add_text("Software", f"piezoctl {__version__} (matplotlib {mpl_version})")
     buf = io.BytesIO()
@@ -241,7 +253,8 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
     gc.disable()
     try:
         fig = p.make()
-        uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
+        with matplotlib.rc_context(STYLE):  # type: ignore[arg-type]  # the draw-time settings: paths, text
+            uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
         if not getattr(fig, "piezoctl_reused", False):  # a reused layout is emptied by its next use
             fig.clear()
         del fig

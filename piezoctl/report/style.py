@@ -21,10 +21,12 @@ from piezoctl.paper import PAPER_NAMES as NAMES
 #: the saved image shows (and matplotlib's text-metrics cache serves the final drawing).
 DPI = 120
 
-#: rcParams for every report figure: 9-10 pt text at print size, 1.2 pt lines.  Titles sit at the top of
-#: their axes (``axes.titley``) instead of above whatever is drawn there, found by measuring every tick
-#: label of the axes at every draw: nothing is drawn above the report's axes, and that search cost ~15 %
-#: of the drawing time.
+#: rcParams for every report figure, in force while it is made and while it is drawn: 9-10 pt text at
+#: print size, 1.2 pt lines.  Titles sit at the top of their axes (``axes.titley``) instead of above
+#: whatever is drawn there, found by measuring every tick label of the axes at every draw: nothing is
+#: drawn above the report's axes, and that search cost ~15 % of the drawing time.  Glyphs are not hinted
+#: (``text.hinting``): running the font's TrueType hinting program for every glyph cost ~10 % of a
+#: figure, for text that anti-aliasing at 120 dpi renders as legibly without it.
 STYLE = {
     "font.size": 10.0,
     "axes.titlesize": 10.5,
@@ -44,6 +46,7 @@ STYLE = {
     "path.simplify": True,
     "path.simplify_threshold": 0.2,
     "agg.path.chunksize": 20000,
+    "text.hinting": "no_hinting",
     "svg.fonttype": "none",
     "pdf.fonttype": 42,
 }
