@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Slices per trace: above the widest axes' width in pixels at the report's 150 dpi.
+#: Slices per trace: above the widest axes' width in pixels at the report's dpi (see ``style.DPI``).
 DISPLAY_COLUMNS = 1200
 
 

@@ -16,17 +16,19 @@ from matplotlib.figure import Figure
 
 from piezoctl.paper import PAPER_NAMES as NAMES
 
-#: Resolution of every report figure, dots per inch: 1200 px across the widest one, crisp on screen and a
-#: third fewer pixels to draw than 150.  Figures are made at it, so the legend placement measures the text
-#: the saved image shows (and matplotlib's text-metrics cache serves the final drawing).
-DPI = 120
+#: Resolution of every report figure, dots per inch: 1000 px across the widest (10 in), the width the
+#: page shows it at (a 1100 px column), so it is drawn at its displayed size instead of being drawn at
+#: 1200 px and scaled down by the browser; 9 pt text is 12.5 px.  A third fewer pixels to rasterise and
+#: encode than 120 dpi (~9 % of a figure's drawing).  Figures are made at it, so the legend placement
+#: measures the text the saved image shows (and matplotlib's text-metrics cache serves the final drawing).
+DPI = 100
 
 #: rcParams for every report figure, in force while it is made and while it is drawn: 9-10 pt text at
 #: print size, 1.2 pt lines.  Titles sit at the top of their axes (``axes.titley``) instead of above
 #: whatever is drawn there, found by measuring every tick label of the axes at every draw: nothing is
 #: drawn above the report's axes, and that search cost ~15 % of the drawing time.  Glyphs are not hinted
 #: (``text.hinting``): running the font's TrueType hinting program for every glyph cost ~10 % of a
-#: figure, for text that anti-aliasing at 120 dpi renders as legibly without it.
+#: figure, for text that anti-aliasing renders as legibly without it.
 STYLE = {
     "font.size": 10.0,
     "axes.titlesize": 10.5,
