@@ -1,7 +1,8 @@
 """Which figures a run folder allows, and writing them with the page.
 
-:func:`plan_figures` decides from the data alone; :func:`write_report` draws
-the figures (on a pool of forked workers when the caller gives one, else one
+:func:`plan_figures` decides from the data alone, and simulates nothing;
+:func:`write_report` draws the figures (on a pool of forked workers when the
+caller gives one, the figures that run the simulator here meanwhile; else one
 after another), saves them to ``figures/`` and embeds them in ``report.html``.
 The report is written beside the data in a hidden staging folder and moved
 into place at the end, so a failed report leaves the previous one (if any)
@@ -347,8 +348,9 @@ def write_report(run_dir: Path, fmt: str = "png", *, make_pool: Callable[[], Any
     make_pool : callable, optional
         Returns an executor (``map_unordered(fn, tasks)``, ``close()``, as in
         :mod:`piezoctl.batch.executors`) whose workers are forked after it is
-        called; the figures are drawn on it when there are at least
-        :data:`POOL_FROM_FIGURES`.  None: drawn one after another here.
+        called; the figures not marked ``local`` are drawn on it when there
+        are at least :data:`POOL_FROM_FIGURES` of them, the local ones here
+        at the same time.  None: all drawn one after another here.
     progress : callable, optional
         ``progress(done, total)`` over the figures.
 

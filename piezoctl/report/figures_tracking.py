@@ -7,7 +7,7 @@ Every function takes data objects from :mod:`piezoctl.report.loaders` (or
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -183,7 +183,7 @@ def tidy_ticks(fig, nbins: int = 4) -> None:
             ax.yaxis.set_major_locator(MaxNLocator(nbins=nbins))
 
 
-def _tracking_row(ax, z, key: str, tr: dict, run: TrackingRun, lo: float, hi: float, c: str) -> None:
+def _tracking_row(ax, z, key: str, tr: Mapping, run: TrackingRun, lo: float, hi: float, c: str) -> None:
     """One row of :func:`tracking_figure`: the whole run on ``ax``, the last period on ``z`` (if any)."""
     t = tr["t"]
     if key == "x":
