@@ -256,9 +256,7 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
         fig = p.make()
         with matplotlib.rc_context(STYLE):  # type: ignore[arg-type]  # the draw-time settings: paths, text
             uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
-        if not getattr(fig, "piezoctl_reused", False):  # a reused layout is emptied by its next use
-            fig.clear()
-        del fig
+        del fig  # not fig.clear(): it empties every Axes (~8 ms each) only to drop them; the collection below frees it
     finally:
         if enabled:
             gc.enable()
