@@ -1,7 +1,8 @@
 """Which figures a run folder allows, and writing them with the page.
 
-:func:`plan_figures` decides from the data alone; :func:`write_report` draws
-the figures (on a pool of forked workers when the caller gives one, else one
+:func:`plan_figures` decides from the data alone, and simulates nothing;
+:func:`write_report` draws the figures (on a pool of forked workers when the
+caller gives one, the figures that run the simulator here meanwhile; else one
 after another), saves them to ``figures/`` and embeds them in ``report.html``.
 The report is written beside the data in a hidden staging folder and moved
 into place at the end, so a failed report leaves the previous one (if any)
@@ -15,25 +16,29 @@ import gc
 import io
 import os
 import shutil
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+
 from piezoctl.errors import DataError
 from piezoctl.report import figures_model as fm
 from piezoctl.report import figures_tracking as ft
 from piezoctl.report.html import FigureEntry, render_page
 from piezoctl.report.loaders import RunFolder, grid_runs, load_run_folder
-from piezoctl.report.openloop import calibration_open_loop, config_from_text, open_loops
-from piezoctl.report.style import display_name, set_omegas
+from piezoctl.report.openloop import DeferredOpenLoops, calibration_open_loop, config_from_text
+from piezoctl.report.style import DPI, STYLE, display_name, set_omegas
 
 FORMATS = ("png", "svg", "pdf")
-DPI = 120  # 1200 px across the widest figure: crisp on screen, a third fewer pixels to draw than 150
 MIME = {"png": "image/png", "svg": "image/svg+xml"}
 #: zlib level 3 instead of 6: a third of the encoding time for ~10 % larger files.
-SAVE_OPTIONS = {"png": {"pil_kwargs": {"compress_level": 3}}}
+PNG_COMPRESS_LEVEL = 3
+#: Palette size of the figures' PNG files (see :func:`png_bytes`).
+PNG_COLOURS = 256
 
 
 @dataclass
@@ -44,6 +49,10 @@ class PlannedFigure:
     name: str
     caption: str
     make: Callable[[], Any]
+    #: Drawn in the planning process, never on a worker: it runs the simulator's kernels (the open loops, eq
+    #: 6's look-up), which cost a start (~0.6 s, numba's first dispatch) that process then pays once, while the
+    #: workers draw the runs, instead of every worker paying it.
+    local: bool = False
 
 
 def _slug(x: float) -> str:
@@ -76,11 +85,10 @@ def plan_figures(rf: RunFolder) -> tuple[list[PlannedFigure], list[str]]:
     cfg, cfg_problem = config_from_text(rf.config_yaml)
     omegas = _omegas(rf, cfg)
     _plan_identification(rf, plan)
-    loops: dict = {}
+    loops = None
     if rf.hysteresis is not None or rf.runs:
-        loops, note = open_loops(cfg, omegas, rf.hysteresis, rf.device_simulated, cfg_problem)
-        notes.append(note)
-    shown = set(omegas) | set(loops)
+        loops = DeferredOpenLoops(cfg, omegas, rf.hysteresis, rf.device_simulated, cfg_problem, notes)
+    shown = set(omegas)
     if rf.hysteresis is not None:
         shown |= _plan_calibration(rf, cfg, omegas, loops, plan)
     grid = grid_runs(rf.runs)
@@ -107,31 +115,33 @@ def _plan_identification(rf: RunFolder, plan: list[PlannedFigure]) -> None:
                                   lambda: fm.identify_traces_figure(rf.identify_traces)))
 
 
-def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: dict, plan: list[PlannedFigure]) -> set:
+def _plan_calibration(rf: RunFolder, cfg, omegas: list[float], loops: DeferredOpenLoops | None,
+                      plan: list[PlannedFigure]) -> set:
     """The calibration's figures; returns the ω (rad/s) they show."""
     h = rf.hysteresis
-    assert h is not None
+    assert h is not None and loops is not None
     cal = calibration_open_loop(h)
-    extra = []
-    if cfg is not None and rf.device_simulated:
+    simulated = cfg is not None and rf.device_simulated
+    slow = [0.5 * h.omega_rad_s] + ([h.omega_rad_s] if cal is None else []) if simulated else []
+
+    def calibration_loops():
         from piezoctl.report.openloop import simulate_open_loop
 
-        extra = [simulate_open_loop(cfg, 0.5 * h.omega_rad_s, h.attrs)]
-        if cal is None:
-            extra.append(simulate_open_loop(cfg, h.omega_rad_s, h.attrs))
-    slow_and_run = extra + [lp for lp in loops.values() if lp.source != "calibration loop"]
-    if cal is not None or slow_and_run:
+        extra = [simulate_open_loop(cfg, w, h.attrs) for w in slow]
+        run = [lp for lp in loops.get().values() if lp.source != "calibration loop"]
+        return fm.calibration_loops_figure(cal, extra + run)
+
+    if cal is not None or simulated:  # simulated: the slow loops at least
         plan.append(PlannedFigure(
             "Calibration", "hysteresis-loops",
             "Open-loop hysteresis loops, input against output (Fig 1-2 style): slow loops coincide (static "
-            "hysteresis); faster ones widen with the dynamics.",
-            lambda: fm.calibration_loops_figure(cal, slow_and_run)))
+            "hysteresis); faster ones widen with the dynamics.", calibration_loops, local=True))
     ws = sorted({h.omega_rad_s, *omegas})
     plan.append(PlannedFigure(
         "Calibration", "static-hysteresis",
         f"Periodic static hysteresis function H of eq (6) at ω = {', '.join(f'{w:g}' for w in ws)} rad/s (Fig 3).",
-        lambda: fm.static_hysteresis_figure(h, ws)))
-    return set(ws) | {lp.omega_rad_s for lp in slow_and_run}
+        lambda: fm.static_hysteresis_figure(h, ws), local=True))
+    return set(ws) | set(slow)
 
 
 def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
@@ -149,7 +159,11 @@ def _plan_runs(grid: list, plan: list[PlannedFigure]) -> None:
                                       partial(ft.timing_figure, r)))
 
 
-def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> None:
+def _loops_figure(loops: DeferredOpenLoops | None, omega_rad_s: float, closed):
+    return ft.loops_figure(loops.get().get(omega_rad_s) if loops is not None else None, closed)
+
+
+def _plan_comparisons(grid: list, loops: DeferredOpenLoops | None, plan: list[PlannedFigure]) -> None:
     by_w: dict[float, list] = {}
     for r in grid:
         by_w.setdefault(r.omega_rad_s, []).append(r)
@@ -163,30 +177,58 @@ def _plan_comparisons(grid: list, loops: dict, plan: list[PlannedFigure]) -> Non
         closed = next((r for r in rs if r.controller == "proposed"), None)
         if closed is None:
             closed = min(rs, key=lambda r: r.metric("mae_um") or float("inf"))
-        ol = loops.get(w)
         plan.append(PlannedFigure(
             "Hysteresis compensation", f"loops-w{_slug(w)}",
             f"Hysteresis loops at {w:g} rad/s, open loop and closed loop with {display_name(closed.controller)} "
-            "(Fig 16-18).", partial(ft.loops_figure, ol, closed)))
+            "(Fig 16-18).", partial(_loops_figure, loops, w, closed), local=True))
 
 
 def _dataset_names(run) -> set:
-    import h5py
+    """The run's datasets, as listed when the folder was loaded (nothing is read)."""
+    return set(run.traces)
 
-    with h5py.File(run.path, "r") as f:
-        return set(f["runs"][run.name])
+
+def png_bytes(fig) -> bytes:
+    """``fig`` drawn by Agg at its own dpi, as a PNG file's bytes.
+
+    An opaque figure (alpha 255 in every pixel, as the report's white figures
+    are) is stored with a palette of 256 colours chosen for it (Pillow's fast
+    octree quantizer): plots are a few line colours on white, and only the
+    anti-aliased edges between them take in-between shades, so the image is
+    the one matplotlib draws to the eye (PSNR ~45 dB against it on the report's
+    figures) in a third of the bytes, and a third of the time to encode
+    (PNG filtering and deflate run over one byte a pixel instead of four).
+    Anything not opaque is kept as RGBA, exactly.
+    """
+    import numpy as np
+    from matplotlib import __version__ as mpl_version
+    from PIL import Image, PngImagePlugin
+
+    from piezoctl import __version__
+
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())
+    if np.all(rgba[..., 3] == 255):
+        image = Image.fromarray(np.ascontiguousarray(rgba[..., :3])).quantize(PNG_COLOURS,
+                                                                              method=Image.Quantize.FASTOCTREE)
+    else:
+        image = Image.fromarray(rgba)
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"piezoctl {__version__} (matplotlib {mpl_version})")
+    buf = io.BytesIO()
+    image.save(buf, format="png", compress_level=PNG_COMPRESS_LEVEL, dpi=(fig.dpi, fig.dpi), pnginfo=info)
+    return buf.getvalue()
 
 
 def _encode(fig, fmt: str, path: Path) -> str:
     """Save ``fig`` to ``path`` and return a data URI for the page (PNG for a PDF)."""
-    fig.savefig(path, format=fmt, dpi=DPI, **SAVE_OPTIONS.get(fmt, {}))
-    if fmt in MIME:
-        data, mime = path.read_bytes(), MIME[fmt]
+    if fmt == "png":
+        data = png_bytes(fig)
+        path.write_bytes(data)
     else:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=DPI)
-        data, mime = buf.getvalue(), "image/png"
-    return f"data:{mime};base64," + base64.b64encode(data).decode("ascii")
+        fig.savefig(path, format=fmt, dpi=DPI)
+        data = path.read_bytes() if fmt in MIME else png_bytes(fig)
+    return f"data:{MIME.get(fmt, 'image/png')};base64," + base64.b64encode(data).decode("ascii")
 
 
 #: The plan being drawn.  A forked worker inherits it (figures are closures over loaded data,
@@ -212,10 +254,9 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
     gc.disable()
     try:
         fig = p.make()
-        uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
-        if not getattr(fig, "piezoctl_reused", False):  # a reused layout is emptied by its next use
-            fig.clear()
-        del fig
+        with matplotlib.rc_context(STYLE):  # type: ignore[arg-type]  # the draw-time settings: paths, text
+            uri = _encode(fig, fmt, Path(stage_dir) / "figures" / f"{p.name}.{fmt}")
+        del fig  # not fig.clear(): it empties every Axes (~8 ms each) only to drop them; the collection below frees it
     finally:
         if enabled:
             gc.enable()
@@ -225,25 +266,67 @@ def render_figure(index: int, fmt: str, stage_dir: str) -> tuple[int, str]:
     return index, uri
 
 
+class _Tally:
+    """``progress(done, total)`` over figures finished in this process and on the workers (thread-safe)."""
+
+    def __init__(self, total: int, progress: Callable[[int, int], None] | None) -> None:
+        self.total, self.progress, self.done = total, progress, 0
+        self.lock = threading.Lock()
+        if progress:
+            progress(0, total)
+
+    def tick(self) -> None:
+        with self.lock:
+            self.done += 1
+            if self.progress:
+                self.progress(self.done, self.total)
+
+
+def _collect(results, uris: list[str], tally: _Tally, errors: list[BaseException]) -> None:
+    """Store the workers' data URIs as they arrive (run in a thread while this process draws its own)."""
+    try:
+        for i, uri in results:
+            uris[i] = uri
+            tally.tick()
+    except BaseException as exc:  # noqa: BLE001  (re-raised by the main thread)
+        errors.append(exc)
+
+
 def _draw_all(plan: list[PlannedFigure], fmt: str, stage: Path, make_pool: Callable[[], Any] | None,
               progress: Callable[[int, int], None] | None) -> list[str]:
-    """Data URIs of every planned figure, in plan order, drawn on a pool when one is worth it."""
+    """Data URIs of every planned figure, in plan order.
+
+    With a pool (when at least :data:`POOL_FROM_FIGURES` figures can go to
+    it), the workers draw every figure not marked ``local`` while this process
+    draws the local ones (simulating the open loops they need) and a thread
+    collects the workers' results; without one, all are drawn here in order.
+    """
     _PLAN[:] = plan
     gc.freeze()  # the loaded data and modules: never scanned again, never copied into forked workers by it
     uris = [""] * len(plan)
-    tasks = [(i, fmt, str(stage)) for i in range(len(plan))]
-    pool = make_pool() if make_pool is not None and len(plan) >= POOL_FROM_FIGURES else None
+    remote = [i for i, p in enumerate(plan) if not p.local]
+    pool = make_pool() if make_pool is not None and len(remote) >= POOL_FROM_FIGURES else None
+    here = [i for i, p in enumerate(plan) if pool is None or p.local]
+    tally = _Tally(len(plan), progress)
+    errors: list[BaseException] = []
+    collector = None
     try:
-        results = pool.map_unordered(render_figure, tasks) if pool is not None else (render_figure(*t) for t in tasks)
-        if progress:
-            progress(0, len(plan))
-        for n, (i, uri) in enumerate(results, 1):
-            uris[i] = uri
-            if progress:
-                progress(n, len(plan))
+        if pool is not None:
+            results = pool.map_unordered(render_figure, [(i, fmt, str(stage)) for i in remote])  # forks here
+            collector = threading.Thread(target=_collect, args=(results, uris, tally, errors), daemon=True)
+            collector.start()
+        for i in here:
+            uris[i] = render_figure(i, fmt, str(stage))[1]
+            tally.tick()
+        if collector is not None:
+            collector.join()
+            if errors:
+                raise errors[0]
     finally:
         if pool is not None:
             pool.close()
+        if collector is not None:
+            collector.join()
         _PLAN.clear()
         gc.unfreeze()
     return uris
@@ -263,8 +346,9 @@ def write_report(run_dir: Path, fmt: str = "png", *, make_pool: Callable[[], Any
     make_pool : callable, optional
         Returns an executor (``map_unordered(fn, tasks)``, ``close()``, as in
         :mod:`piezoctl.batch.executors`) whose workers are forked after it is
-        called; the figures are drawn on it when there are at least
-        :data:`POOL_FROM_FIGURES`.  None: drawn one after another here.
+        called; the figures not marked ``local`` are drawn on it when there
+        are at least :data:`POOL_FROM_FIGURES` of them, the local ones here
+        at the same time.  None: all drawn one after another here.
     progress : callable, optional
         ``progress(done, total)`` over the figures.
 
