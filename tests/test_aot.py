@@ -151,3 +151,32 @@ def test_a_module_that_will_not_load_falls_back_to_the_jit(tmp_path, monkeypatch
     (folder / (name + aot._suffix())).write_bytes(b"not an ELF file")
     assert aot.find(func, SIG) is not None
     assert aot.load(func, SIG) is None
+
+
+def test_compiled_table_lookup_gives_the_jit_values_bit_for_bit(built):
+    from piezoctl.models import static
+
+    kernel = static._lookup_many
+    kernel.build_ahead()
+    compiled = _fresh(kernel)
+    rng = np.random.default_rng(5)
+    table = np.cumsum(rng.standard_normal(2097))
+    phase = rng.uniform(-1.0, 8.0, 5000)  # phases outside [0, 2π) wrap, as Python's % does
+    a, b = np.empty_like(phase), np.empty_like(phase)
+    compiled(table, phase, a)
+    jit.materialise()
+    kernel.jit(table, phase, b)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_calibration_and_the_reports_open_loops_never_import_numba(built, tmp_path):
+    """What a report draws for a simulated run (eq 6's table, the open loops) and a calibration."""
+    code = ("import sys\nfrom piezoctl.config import Config, default_gains\n"
+            "from piezoctl.experiment.calibrate import calibrate\n"
+            "from piezoctl.report.openloop import simulate_open_loop\n"
+            "cfg = Config(gains=default_gains())\n"
+            "table = calibrate(cfg).hysteresis\ntable.H([0.0, 1.0, 7.0])\nsimulate_open_loop(cfg, 30.0)\n"
+            "print('numba' in sys.modules)")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PIEZOCTL_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-1] == "False", out.stderr[-2000:]

@@ -32,6 +32,6 @@ def warm_up(
         typer.echo(f"warning: no ahead-of-time copy ({times['aot_error']}); commands start numba's JIT "
                    "instead (~0.5-1 s slower to start, same results)", err=True)
     else:
-        typer.echo(f"fused loop and open-loop drive compiled ahead of time ({times['aot_s']:.1f} s): "
+        typer.echo(f"fused loop, open-loop drive and eq 6 lookup compiled ahead of time ({times['aot_s']:.1f} s): "
                    "commands start without numba")
     typer.echo(f"warm-up done in {time.perf_counter() - t0:.1f} s")

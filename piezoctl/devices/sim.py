@@ -39,10 +39,13 @@ class SimDevice:
         self._t_read = 0
 
     def open(self) -> None:
-        """Compile the stage's kernels (on a throw-away copy), then start from rest at t = 0."""
-        warm = VirtualStage(self.stage.physics)
-        warm.read_v()
-        warm.write_v(0.0)
+        """Start from rest at t = 0.
+
+        Nothing is compiled here: the virtual stage is no session device (no
+        watchdog waits on it), and its users play whole sequences through
+        :meth:`run_open_loop`, whose ahead-of-time compiled copy needs no numba.
+        ``read_v``/``write_v`` load their kernels on first call.
+        """
         self.stage.reset()
 
     def close(self) -> None:

@@ -36,7 +36,7 @@ def phase_lookup(table, phase):
     return (1.0 - f) * table[i0] + f * table[i1]
 
 
-@njit(cache=True)
+@njit(cache=True, aot="void(f8[::1], f8[::1], f8[::1])")
 def _lookup_many(table, phase, out):
     for k in range(phase.size):
         out[k] = phase_lookup(table, phase[k])
@@ -77,7 +77,7 @@ class StaticHysteresis:
         """H(x, t, ω) of eq (6) at the given reference phases ``ω t`` (rad), sensor V."""
         ph = np.ascontiguousarray(np.atleast_1d(phase_rad), dtype=float)
         out = np.empty_like(ph)
-        _lookup_many(self.h1_v, ph, out)
+        _lookup_many(np.ascontiguousarray(self.h1_v, dtype=float), ph, out)
         return out
 
     @classmethod

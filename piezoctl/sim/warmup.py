@@ -5,7 +5,7 @@ Three moments, three functions:
 - :func:`warm` (``piezoctl warm-up``, run by ``make install``): compile every
   kernel into numba's on-disk cache (the first time ~10 s, then ~0.3 s to
   load), then build the ahead-of-time compiled copies of the entry kernels
-  (the fused loop, the open-loop drive; :mod:`piezoctl.jit.aot`, ~6 s each,
+  (the fused loop, the open-loop drive, eq 6's lookup; :mod:`piezoctl.jit.aot`, ~6 s each,
   once per source), so that later commands start without numba at all.
 - :func:`prepare`: what a process needs before its runs: the fused loop
   loaded (its compiled copy, else numba's).  Each pool worker calls it once.
@@ -102,6 +102,7 @@ def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str
     """
     from piezoctl.controllers.composite import make_controller
     from piezoctl.models.stage import VirtualStage, build_stage_physics
+    from piezoctl.models.static import StaticHysteresis
     from piezoctl.sim.tracking import run_tracking
 
     cfg = cfg or Config(gains=default_gains())
@@ -119,6 +120,7 @@ def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str
         stage = VirtualStage(build_stage_physics(cfg.stage, cfg.dt_s), seed=cfg.stage.seed)
         stage.run_open_loop(np.zeros(10))
         stage.write_v(stage.read_v())
+        StaticHysteresis(np.zeros(8), 1.0, 1.0).H(np.zeros(3))  # eq 6's table lookup (reports, calibrate)
         times["stage_s"] = time.perf_counter() - t0
     if ahead:
         t0 = time.perf_counter()
