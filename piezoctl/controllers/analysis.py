@@ -29,35 +29,38 @@ from piezoctl.models.plant import zoh_discretize
 
 
 def _probe(gains: GainSet, model: ModelParams, dt_s: float, plant: ModelParams | None):
-    """One-sample map of the real kernel around the plant, as a function of (state, drift).
+    """One-sample map of the real kernel around the plant, as a function of (state, drift, memory).
 
-    Returns a function ``step(v, d) -> v_next`` acting on v = [x, x', c...]
-    (sensor V, V/s, then the controller's linear states, e.g. x_{k-1} and z
-    for the paper's laws) with the reference at zero, the learning memory's
-    delayed term held at zero and a constant plant input d (sensor V/s^2)
-    added to ``b·u``; and the state size n.  The map is linear in (v, d), so
-    probing it with unit vectors gives the closed loop.
+    Returns a function ``step(v, d=0, w=0) -> (v_next, parts)`` acting on
+    v = [x, x', c...] (sensor V, V/s, then the controller's linear states,
+    e.g. x_{k-1} and z for the paper's laws) with the reference at zero, a
+    constant plant input d (sensor V/s^2) added to ``b·u``, and every stored
+    sample of the learning memory equal to w, so that its delayed term reads
+    back w; ``parts`` are the controller's parts (:data:`PARTS` order), valid
+    until the next call.  Also returns the state size n.  The map is linear
+    in (v, d, w), so probing it with unit vectors gives the closed loop.
+
+    The Q-filter is dropped: with the memory held constant it has no effect,
+    and its reach could exceed the probe's arbitrary 1-s period and be refused.
     """
     plant = plant or model
     zoh = zoh_discretize(plant.a1, plant.a2, dt_s)
-    # The memory is held at zero, so its Q-filter has no effect here; drop it, or its reach
-    # could exceed the probe's arbitrary 1-s period and be refused.
     if gains.q_filter_hz:
         gains = replace(gains, q_filter_hz=0.0)
     ctrl = make_controller(gains, model, dt_s, period_s=1.0, u_limits_v=(-np.inf, np.inf))
     idx = list(ctrl.probe_indices)
     n = 2 + len(idx)
-    # The kernel's own arithmetic, interpreted: a dozen probes need no numba start (~0.5 s).
+    # The kernel's own arithmetic, interpreted: a few dozen probes need no numba start (~0.5 s).
     kernel = python_kernel(ctrl.kernel)
 
-    def step(v: np.ndarray, d: float) -> np.ndarray:
+    def step(v: np.ndarray, d: float = 0.0, w: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         ctrl.reset()
         ctrl.set_steady()
         ctrl.state[idx] = v[2:]
-        u = kernel(ctrl.params, ctrl.state, ctrl.memory * 0.0, ctrl.table,
-                        v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
+        mem = np.full(ctrl.memory.size, float(w))
+        u = kernel(ctrl.params, ctrl.state, mem, ctrl.table, v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
         xv = zoh.phi @ v[:2] + zoh.gamma * (plant.b * u + d)
-        return np.concatenate([xv, ctrl.state[idx]])
+        return np.concatenate([xv, ctrl.state[idx]]), ctrl.parts
 
     return step, n
 
@@ -88,7 +91,7 @@ def per_sample_matrix(gains: GainSet, model: ModelParams, dt_s: float,
     for j in range(n):
         v = np.zeros(n)
         v[j] = 1.0
-        m[:, j] = step(v, 0.0)
+        m[:, j] = step(v)[0]
     return m
 
 
@@ -129,7 +132,7 @@ def steady_drift_error_v(gains: GainSet, model: ModelParams, dt_s: float, drift:
     """
     step, n = _probe(gains, model, dt_s, plant)
     m = per_sample_matrix(gains, model, dt_s, plant)
-    g = step(np.zeros(n), float(drift))
+    g = step(np.zeros(n), d=float(drift))[0]
     return float(np.linalg.solve(np.eye(n) - m, g)[0])
 
 
@@ -170,30 +173,16 @@ def learning_io(gains: GainSet, model: ModelParams, dt_s: float,
     d : float
         In the state units of :func:`per_sample_matrix`; f̂ and w in sensor V/s.
     """
-    plant = plant or model
-    zoh = zoh_discretize(plant.a1, plant.a2, dt_s)
-    ctrl = make_controller(replace(gains, q_filter_hz=0.0), model, dt_s, period_s=1.0,
-                           u_limits_v=(-np.inf, np.inf))
-    idx = list(ctrl.probe_indices)
-    n = 2 + len(idx)
+    step, n = _probe(gains, model, dt_s, plant)
     i_fhat = PARTS.index("f_hat")
-    kernel = python_kernel(ctrl.kernel)  # a few dozen calls: the interpreter, not numba's start-up
-
-    def step(v: np.ndarray, w: float) -> tuple[np.ndarray, float]:
-        ctrl.reset()
-        ctrl.set_steady()
-        ctrl.state[idx] = v[2:]
-        mem = np.full(ctrl.memory.size, float(w))  # every stored sample w: the read-back is w
-        u = kernel(ctrl.params, ctrl.state, mem, ctrl.table, v[0], 0.0, 0.0, 0.0, 0.0, ctrl.parts)
-        xv = zoh.phi @ v[:2] + zoh.gamma * (plant.b * u)
-        return np.concatenate([xv, ctrl.state[idx]]), float(ctrl.parts[i_fhat])
-
     m, c = np.zeros((n, n)), np.zeros(n)
     for j in range(n):
         v = np.zeros(n)
         v[j] = 1.0
-        m[:, j], c[j] = step(v, 0.0)
-    b, d = step(np.zeros(n), 1.0)
+        m[:, j], parts = step(v)
+        c[j] = parts[i_fhat]
+    b, parts = step(np.zeros(n), w=1.0)
+    d = float(parts[i_fhat])
     return m, b, c, d
 
 
