@@ -23,15 +23,15 @@ def warm_up(
 
     cold = cache_is_cold()
     t0 = time.perf_counter()
-    times = warm()
+    done = warm()
     if quiet:
         return
     what = "compiled into numba's cache" if cold else "already in numba's cache, loaded"
-    typer.echo(f"simulation kernels {what} in {times['closed_loop_s'] + times['stage_s']:.1f} s")  # type: ignore[operator]
-    if "aot_error" in times:
-        typer.echo(f"warning: no ahead-of-time copy ({times['aot_error']}); commands start numba's JIT "
+    typer.echo(f"simulation kernels {what} in {done.jit_s:.1f} s")
+    if done.aot_error is not None:
+        typer.echo(f"warning: no ahead-of-time copy ({done.aot_error}); commands start numba's JIT "
                    "instead (~0.5-1 s slower to start, same results)", err=True)
     else:
-        typer.echo(f"fused loop, open-loop drive and eq 6 lookup compiled ahead of time ({times['aot_s']:.1f} s): "
+        typer.echo(f"fused loop, open-loop drive and eq 6 lookup compiled ahead of time ({done.aot_s:.1f} s): "
                    "commands start without numba")
     typer.echo(f"warm-up done in {time.perf_counter() - t0:.1f} s")

@@ -17,6 +17,7 @@ Three moments, three functions:
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +84,26 @@ def prepare(cfg: Config | None = None) -> None:
         run_tracking(cfg, name, cfg.reference.omega_rad_s[0], None, duration_s=0.002)
 
 
-def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str]:
+@dataclass(frozen=True)
+class WarmUp:
+    """What :func:`warm` did, and how long it took.
+
+    Attributes
+    ----------
+    jit_s : float
+        Filling (or loading) numba's cache with every simulation kernel, s.
+    aot_s : float
+        Building the entry kernels' ahead-of-time copies, s (0 when not asked).
+    aot_error : str or None
+        Why a copy could not be built (one line; the JIT then serves), else None.
+    """
+
+    jit_s: float
+    aot_s: float = 0.0
+    aot_error: str | None = None
+
+
+def warm(cfg: Config | None = None, ahead: bool = True) -> WarmUp:
     """Fill numba's cache with every simulation kernel, then build the ahead-of-time copies.
 
     A 20-ms run of each controller kind of ``cfg`` (default: the embedded
@@ -93,12 +113,7 @@ def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str
     (:func:`piezoctl.jit.jit_only`), so its cache serves where no compiled copy
     loads.  Then, with ``ahead``, each entry kernel is compiled ahead of time
     (seconds, once per source; a failure, e.g. no C compiler, is reported in
-    the result under ``aot_error`` and leaves the JIT in use).
-
-    Returns
-    -------
-    dict
-        ``closed_loop_s``, ``stage_s`` and ``aot_s`` (s), and ``aot_error`` when a build failed.
+    the result's ``aot_error`` and leaves the JIT in use).
     """
     from piezoctl.controllers.composite import make_controller
     from piezoctl.models.stage import VirtualStage, build_stage_physics
@@ -106,7 +121,6 @@ def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str
     from piezoctl.sim.tracking import run_tracking
 
     cfg = cfg or Config(gains=default_gains())
-    times: dict[str, float | str] = {}
     t0 = time.perf_counter()
     kinds = {"pid" if g.controller == "pid" else "composite": name for name, g in cfg.gains.items()}
     omega = cfg.reference.omega_rad_s[0]
@@ -115,22 +129,20 @@ def warm(cfg: Config | None = None, ahead: bool = True) -> dict[str, float | str
             run_tracking(cfg, name, omega, None, duration_s=0.02)
             ctrl = make_controller(cfg.gains[name], cfg.model, cfg.dt_s, 1.0)
             ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0)
-        times["closed_loop_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
         stage = VirtualStage(build_stage_physics(cfg.stage, cfg.dt_s), seed=cfg.stage.seed)
         stage.run_open_loop(np.zeros(10))
         stage.write_v(stage.read_v())
         StaticHysteresis(np.zeros(8), 1.0, 1.0).H(np.zeros(3))  # eq 6's table lookup (reports, calibrate)
-        times["stage_s"] = time.perf_counter() - t0
-    if ahead:
-        t0 = time.perf_counter()
-        for kernel in jit.entry_kernels():
-            try:
-                kernel.build_ahead()
-            except Exception as exc:  # no compiler, no numba.pycc, ...: the JIT serves, slower to start
-                times["aot_error"] = f"{kernel.__name__}: {type(exc).__name__}: {exc}".splitlines()[0]
-        times["aot_s"] = time.perf_counter() - t0
-    return times
+    jit_s = time.perf_counter() - t0
+    if not ahead:
+        return WarmUp(jit_s)
+    t0, error = time.perf_counter(), None
+    for kernel in jit.entry_kernels():
+        try:
+            kernel.build_ahead()
+        except Exception as exc:  # no compiler, no numba.pycc, ...: the JIT serves, slower to start
+            error = f"{kernel.__name__}: {type(exc).__name__}: {exc}".splitlines()[0]
+    return WarmUp(jit_s, time.perf_counter() - t0, error)
 
 
 def kernels_loaded() -> bool:
