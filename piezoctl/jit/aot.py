@@ -138,7 +138,7 @@ def load(func: types.FunctionType, signature: str) -> Callable | None:
         return None
     name = path.name[: -len(_suffix())]
     if name in sys.modules:
-        return getattr(sys.modules[name], func.__name__)
+        return getattr(sys.modules[name], func.__name__, None)
     spec = importlib.util.spec_from_file_location(name, path)
     if spec is None or spec.loader is None:
         return None
