@@ -40,8 +40,7 @@ _BLOCK = struct.Struct("<IIQII")
 BLOCK_MAGIC = 0x4B4C4250
 #: Most rows in one block (a block is written with one ``write``).
 MAX_BLOCK_ROWS = 4096
-#: The ``traces.h5`` layout while and after streaming.
-H5_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True, fletcher32=True)  # checksummed chunks
+#: Chunk of the ``traces.h5`` datasets while streaming, samples (options: io.hdf5.DATASET_OPTIONS).
 H5_CHUNK = 4096
 
 
@@ -238,6 +237,7 @@ class H5Builder:
     def __init__(self, out: Path, meta: JournalMeta):
         import h5py
 
+        from piezoctl.io.hdf5 import DATASET_OPTIONS
         from piezoctl.io.traces import LONG_NAMES, stamp_provenance
 
         self.out, self.tmp = Path(out), Path(str(out) + ".tmp")
@@ -249,7 +249,8 @@ class H5Builder:
             self.g.attrs[k] = "none" if v is None else v
         self.ds = []
         for name, units in meta.columns:
-            d = self.g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(H5_CHUNK,), dtype="f8", **H5_OPTS)
+            d = self.g.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(H5_CHUNK,), dtype="f8",
+                                   **DATASET_OPTIONS)
             d.attrs["units"], d.attrs["long_name"] = units, LONG_NAMES.get(name, name)
             self.ds.append(d)
         self.ds[0].make_scale("t")
@@ -272,10 +273,12 @@ class H5Builder:
 
     def finish(self, status: str, attrs: dict | None = None, extras=()) -> int:
         """Write ``attrs``, ``extras`` and ``status``, fsync, rename over ``out``; the samples written."""
+        from piezoctl.io.hdf5 import DATASET_OPTIONS
+
         for k, v in (attrs or {}).items():
             self.g.attrs[k] = "none" if v is None else v
         for name, data, units, long_name in extras:
-            e = self.g.create_dataset(name, data=np.asarray(data, dtype=float), **H5_OPTS)
+            e = self.g.create_dataset(name, data=np.asarray(data, dtype=float), **DATASET_OPTIONS)
             e.attrs["units"], e.attrs["long_name"] = units, long_name
         self.g.attrs["samples_flushed"] = self.n
         self.g.attrs["status"] = status
