@@ -82,8 +82,11 @@ def test_full_disk_is_one_line_and_keeps_earlier_runs(tmp_path, no_space, comman
     assert tree(tmp_path / "runs") == before  # nothing new, nothing changed, no staging folder
 
 
-@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc")
 def test_full_disk_in_compare_is_one_line_and_keeps_the_finished_parts(tmp_path, monkeypatch):
+    import builtins
+
+    import piezoctl.io.atomic as atomic
+
     out = tmp_path / "cmp"
     args = ("compare", PAPER, "-c", "emk", "-w", "10,30", "-d", "0.05", "--scheduler", "serial",
             "--no-report", "--out", out)
@@ -92,18 +95,79 @@ def test_full_disk_in_compare_is_one_line_and_keeps_the_finished_parts(tmp_path,
     victim.unlink()  # one run to compute again
     before = tree(out)
 
-    real_fsync = os.fsync
+    class Full:  # a file on a full disk: opening works, writing fails (ext4 reserves blocks at write)
+        def __init__(self, fh):
+            self.fh = fh
 
-    def full_for_parts(fd):  # the disk fills up when the run's part file is written
-        if "/parts/" in os.readlink(f"/proc/self/fd/{fd}"):
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def write(self, data):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        real_fsync(fd)
 
-    monkeypatch.setattr(os, "fsync", full_for_parts)
+    def open_full_for_parts(path, mode="r", *a, **k):  # the disk fills up when a part file is written
+        fh = builtins.open(path, mode, *a, **k)
+        return Full(fh) if "/parts/" in str(path) and "w" in mode else fh
+
+    monkeypatch.setattr(atomic, "open", open_full_for_parts, raising=False)
     r = invoke(*args)
     one_line_error(r, str(out / "parts"), "No space left on device")
     after = tree(out)
     assert {k: v for k, v in after.items() if k != ".lock"} == {k: v for k, v in before.items() if k != ".lock"}
+
+
+def test_a_failed_sync_of_the_parts_is_one_line(tmp_path, monkeypatch):
+    """Parts are made durable by one syncfs a second; a write-back error it reports (EIO) fails the
+    compare with one line naming the parts folder, and a second compare finishes the folder."""
+    import ctypes
+
+    import piezoctl.io.atomic as atomic
+
+    calls = []
+
+    def failing_syncfs(fd):
+        calls.append(os.readlink(f"/proc/self/fd/{fd}") if Path("/proc/self/fd").is_dir() else fd)
+        ctypes.set_errno(errno.EIO)
+        return -1
+
+    out = tmp_path / "cmp"
+    args = ("compare", PAPER, "-c", "emk", "-w", "10,30", "-d", "0.05", "--scheduler", "serial",
+            "--no-report", "--out", out)
+    monkeypatch.setattr(atomic, "_syncfs", lambda: failing_syncfs)
+    r = invoke(*args)
+    one_line_error(r, str(out / "parts"), "Input/output error", "EIO")
+    assert calls and all(str(c).endswith("/parts") for c in calls if isinstance(c, str))
+    monkeypatch.undo()
+    r = invoke(*args)
+    assert r.exit_code == 0, r.output
+    assert len(list((out / "parts").glob("*.json"))) == 2
+
+
+def test_sync_filesystem_makes_the_parts_durable_once_per_group(tmp_path, monkeypatch):
+    """Writing parts costs no fsync per file; flush() ends with one sync of the parts' file system."""
+    import piezoctl.io.atomic as atomic
+    from piezoctl.io.parts import PartStore
+
+    fsyncs, syncs = [], []
+    monkeypatch.setattr(os, "fsync", lambda fd: fsyncs.append(fd))
+    monkeypatch.setattr(atomic, "_syncfs", lambda: (lambda fd: syncs.append(fd) or 0))
+    with PartStore(tmp_path / "c", {"kind": "test"}) as store:
+        fsyncs.clear()
+        for i in range(20):
+            store.write({"key": f"k{i:02d}", "traces": False}, None)
+        store.flush()
+        assert fsyncs == [] and len(syncs) == 1
+        store.flush()  # nothing new: no second sync
+        assert len(syncs) == 1
+        assert sorted(store.done([f"k{i:02d}" for i in range(20)])) == [f"k{i:02d}" for i in range(20)]
+    reopened = PartStore(tmp_path / "c", {"kind": "test"})  # read back from the files, digests checked
+    try:
+        assert len(reopened.done([f"k{i:02d}" for i in range(20)])) == 20 and not reopened.damaged
+    finally:
+        reopened.close()
 
 
 def _can_mount(path: Path, *options: str) -> bool:

@@ -95,7 +95,12 @@ def _feedforward(hysteresis_file: Path | None):
     if hysteresis_file is not None:
         digest = hashlib.sha256(Path(hysteresis_file).read_bytes()).hexdigest()[:16]
         return lambda _cfg: ("file", f"file:{digest}")
-    return lambda c: (calibration_key(c), f"calibration:{calibration_key(c)}")
+
+    def from_calibration(c: Config) -> tuple[str, str]:
+        key = calibration_key(c)
+        return key, f"calibration:{key}"
+
+    return from_calibration
 
 
 def identity_of(cfg: Config, plan: Plan, hysteresis_file: Path | None) -> dict:

@@ -26,7 +26,7 @@ def _plain(value: Any) -> Any:
         return gain_set_to_dict(value)
     if is_dataclass(value) and not isinstance(value, type):
         cls = type(value)
-        return {inputs.yaml_name(cls, f.name): _plain(getattr(value, f.name)) for f in inputs.file_fields(cls)}
+        return {key: _plain(getattr(value, name)) for name, key in inputs.file_keys(cls)}
     if isinstance(value, dict):
         return {key: _plain(item) for key, item in value.items()}
     if isinstance(value, (tuple, list)):
@@ -38,7 +38,7 @@ def gain_set_to_dict(gains: GainSet) -> dict:
     """The keys a gain set of its controller may have (the controller is its key), YAML names."""
     controller = gains.controller if gains.controller in ("emk", "observer", "proposed", "pid") else "proposed"
     allowed = inputs.gain_keys(controller)[0]
-    plain = {inputs.yaml_name(GainSet, f.name): getattr(gains, f.name) for f in inputs.file_fields(GainSet)}
+    plain = {key: getattr(gains, name) for name, key in inputs.file_keys(GainSet)}
     return {key: plain[key] for key in allowed}
 
 

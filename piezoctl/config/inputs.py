@@ -36,6 +36,7 @@ def _meta(hint: Any) -> tuple[Any, list[Any]]:
     return hint, []
 
 
+@functools.cache
 def yaml_name(cls: type, name: str) -> str:
     """The key a field is written under (its alias: ``lambda`` for ``lam``)."""
     for m in _meta(hints(cls)[name])[1]:
@@ -51,12 +52,20 @@ def hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls, include_extras=True)
 
 
-def file_fields(cls: type) -> list[dataclasses.Field]:
+@functools.cache
+def file_fields(cls: type) -> tuple[dataclasses.Field, ...]:
     """The fields of ``cls`` a file may give, in order (provenance left out)."""
-    return [f for f in dataclasses.fields(cls)
-            if not f.metadata.get("provenance") and not (cls is schema.GainSet and f.name == "controller")]
+    return tuple(f for f in dataclasses.fields(cls)
+                 if not f.metadata.get("provenance") and not (cls is schema.GainSet and f.name == "controller"))
 
 
+@functools.cache
+def file_keys(cls: type) -> tuple[tuple[str, str], ...]:
+    """``(attribute, YAML key)`` of each of :func:`file_fields`, in order."""
+    return tuple((f.name, yaml_name(cls, f.name)) for f in file_fields(cls))
+
+
+@functools.cache
 def gain_keys(controller: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The YAML keys a gain set of ``controller`` may have, and those it must have."""
     allowed, required = [], []

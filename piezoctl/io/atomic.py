@@ -5,7 +5,10 @@ Every file piezoctl writes goes through this module:
 * :func:`atomic_write` writes bytes (or text) to a hidden temporary name beside
   the destination (``.<name>.tmp-<pid>``), fsyncs it and renames it over the
   destination (``os.replace`` is atomic on one file system), then fsyncs the
-  folder.
+  folder.  With ``durable=False`` it skips both fsyncs: the file is still only
+  ever absent or whole under its name for every reader and after ``kill -9``,
+  and a writer of many small files (a compare's parts) makes them durable in
+  groups with :func:`sync_filesystem`.
 * :func:`staged_dir` yields a hidden staging folder (``.<name>.partial-<pid>``,
   marked as ours by a small ``.piezoctl-stage`` file) that is renamed into place
   when the block succeeds; on any error, Ctrl-C included, it is removed and
@@ -83,12 +86,58 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def sync_filesystem(path: Path) -> None:
+    """Make everything written so far to the file system holding ``path`` durable.
+
+    One ``syncfs(2)`` (Linux) instead of an fsync per file and per rename: a
+    compare's thousand part files cost one call a second, not two thousand
+    fsyncs.  Where libc has no ``syncfs``, ``sync(2)`` does the same for every
+    file system.
+
+    Raises
+    ------
+    StorageError
+        The kernel reports a write-back error (a failing or full disk).
+    """
+    fn = _syncfs()
+    if fn is None:
+        os.sync()
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        if fn(fd) != 0:
+            import ctypes
+
+            code = ctypes.get_errno()
+            raise storage_error(OSError(code, os.strerror(code)), path, "sync")
+    finally:
+        os.close(fd)
+
+
+_SYNCFS: list = []
+
+
+def _syncfs():
+    """libc's ``syncfs`` (loaded once), or None where there is none."""
+    if not _SYNCFS:
+        try:
+            import ctypes
+
+            fn = ctypes.CDLL(None, use_errno=True).syncfs
+            fn.argtypes = [ctypes.c_int]
+            _SYNCFS.append(fn)
+        except (OSError, AttributeError):
+            _SYNCFS.append(None)
+    return _SYNCFS[0]
+
+
 def tmp_name(path: Path) -> Path:
     """The hidden temporary name :func:`atomic_write` uses for ``path``."""
     return path.parent / f".{path.name}{TMP_TAG}{os.getpid()}"
 
 
-def atomic_write(path: Path, data: bytes | bytearray | memoryview | str, *, shown: Path | None = None) -> None:
+def atomic_write(path: Path, data: bytes | bytearray | memoryview | str, *, shown: Path | None = None,
+                 durable: bool = True) -> None:
     """Write ``data`` to ``path`` so that ``path`` is always either old or complete.
 
     Parameters
@@ -99,6 +148,10 @@ def atomic_write(path: Path, data: bytes | bytearray | memoryview | str, *, show
         Text is written as UTF-8.
     shown : Path, optional
         The path named in an error message (default ``path``).
+    durable : bool
+        fsync the file and its folder before returning (default).  False: the
+        caller makes it durable later (:func:`sync_filesystem`); until then a
+        power cut may lose it or leave it empty, never a crash of this process.
 
     Raises
     ------
@@ -111,8 +164,9 @@ def atomic_write(path: Path, data: bytes | bytearray | memoryview | str, *, show
     try:
         with open(tmp, "wb") as fh:
             fh.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except OSError as exc:
         _unlink_quietly(tmp)
@@ -120,7 +174,8 @@ def atomic_write(path: Path, data: bytes | bytearray | memoryview | str, *, show
     except BaseException:
         _unlink_quietly(tmp)
         raise
-    fsync_dir(path.parent)
+    if durable:
+        fsync_dir(path.parent)
 
 
 def _unlink_quietly(path: Path) -> None:

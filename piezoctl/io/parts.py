@@ -8,13 +8,21 @@ Layout of a compare folder::
     DIR/parts/<key>.h5        its traces as /runs/<group>, when the run keeps them
     DIR/traces.h5, mae.*      rebuilt from the parts at the end of every compare
 
-Every file is written atomically: to a hidden temporary name, flushed and
-fsynced, then renamed over its final name (:func:`atomic_write`); part files
-by a background thread, so that waiting for the disk overlaps the runs.  A run is
-complete when its ``.json`` exists; it is written after its ``.h5``.  So a
-compare killed at any instant (``kill -9``) leaves only whole files and
-temporary names, and the next compare into the folder skips the runs that
-finished.  A folder is locked (``flock``) while a compare writes to it.
+Every file is written atomically: to a hidden temporary name, then renamed
+over its final name (:func:`atomic_write`); part files by a background
+thread, so that waiting for the disk overlaps the runs.  A run is complete
+when its ``.json`` exists; it is written after its ``.h5``.  So a compare
+killed at any instant (``kill -9``) leaves only whole files and temporary
+names, and the next compare into the folder skips the runs that finished.  A
+folder is locked (``flock``) while a compare writes to it.
+
+Part files are made durable in groups: one ``syncfs`` at most every
+:data:`SYNC_EVERY_S` and once more before :meth:`PartStore.flush` returns,
+instead of two fsyncs per part (a 1 000-run sweep spent ~1 s of its 4 s on
+them).  A power cut therefore loses at most the last second's parts, or
+leaves them empty or without their ``.h5``: the checksums below catch each
+case and those runs are computed again.  The folder's other files
+(``compare.json``, ``traces.h5``, the tables) are fsynced one by one.
 
 What is written is checksummed: a summary carries the SHA-256 of its own
 JSON (``summary_sha256``) and of its ``.h5`` (``h5_sha256``).  A part that is
@@ -31,6 +39,7 @@ import json
 import math
 import queue
 import threading
+import time
 from collections.abc import Iterable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -39,7 +48,7 @@ import h5py
 
 from piezoctl import __version__
 from piezoctl.errors import ConfigError, DataError
-from piezoctl.io.atomic import TMP_TAG, atomic_write, fsync_dir, make_dirs, storage_error
+from piezoctl.io.atomic import TMP_TAG, atomic_write, fsync_dir, make_dirs, storage_error, sync_filesystem
 from piezoctl.io.hdf5 import h5_writer
 from piezoctl.io.traces import stamp_provenance
 
@@ -49,6 +58,10 @@ _TMP_TAG = TMP_TAG
 SUMMARY_DIGEST = "summary_sha256"
 #: Summary field holding the SHA-256 of the run's part .h5 file.
 H5_DIGEST = "h5_sha256"
+#: Part files written are made durable (one ``syncfs``) at least this often while a compare runs, s.
+SYNC_EVERY_S = 1.0
+#: Queued to the writer thread: make the parts written so far durable.
+_SYNC = object()
 __all__ = ["IDENTITY_FILE", "PartStore", "atomic_write", "differences", "json_text"]
 
 
@@ -90,6 +103,9 @@ class PartStore:
         self._queue: queue.Queue = queue.Queue(maxsize=64)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._unsynced = False
+        #: Summaries this store wrote, as read back from their text: :meth:`done` need not read the files.
+        self._written: dict[str, dict] = {}
         ident_path = self.root / IDENTITY_FILE
         #: Part files found damaged by :meth:`done` (and removed), with why.
         self.damaged: list[str] = []
@@ -142,8 +158,9 @@ class PartStore:
             raise storage_error(exc, self.parts) from None
 
     def close(self) -> None:
-        """Write the parts still queued, then release the folder's lock."""
+        """Write the parts still queued and make them durable, then release the folder's lock."""
         if self._thread is not None:
+            self._queue.put(_SYNC)
             self._queue.join()
         if not self._lock.closed:
             self._lock.close()
@@ -159,9 +176,14 @@ class PartStore:
 
         A damaged part (see the module doc) counts as not finished: its files
         are removed, so the run is computed again, and :attr:`damaged` names it.
+        Parts this store wrote (after :meth:`flush`) are returned as written,
+        without reading them back.
         """
         out = {}
         for key in keys:
+            if key in self._written:
+                out[key] = self._written[key]
+                continue
             path = self.parts / f"{key}.json"
             if not path.exists():
                 continue
@@ -212,19 +234,37 @@ class PartStore:
         self._queue.put((record, h5))
 
     def _writer(self) -> None:
+        synced = time.monotonic()
         while True:
-            record, h5 = self._queue.get()
+            item = self._queue.get()
             try:
                 if self._error is None:
-                    key = record["key"]
-                    if h5 is not None:
-                        atomic_write(self.parts / f"{key}.h5", h5)
-                        record[H5_DIGEST] = hashlib.sha256(h5).hexdigest()
-                    atomic_write(self.parts / f"{key}.json", _with_digest(record))
+                    if item is _SYNC:
+                        self._sync()
+                    else:
+                        self._write_part(*item)
+                        if time.monotonic() - synced >= SYNC_EVERY_S:
+                            self._sync()
+                            synced = time.monotonic()
             except BaseException as exc:  # noqa: BLE001  (raised again by flush)
                 self._error = exc
             finally:
                 self._queue.task_done()
+
+    def _write_part(self, record: dict, h5: bytes | None) -> None:
+        key = record["key"]
+        if h5 is not None:
+            atomic_write(self.parts / f"{key}.h5", h5, durable=False)
+            record[H5_DIGEST] = hashlib.sha256(h5).hexdigest()
+        text = _with_digest(record)
+        atomic_write(self.parts / f"{key}.json", text, durable=False)
+        self._unsynced = True
+        self._written[key] = json.loads(text)  # what done() would read back: NaN as None, lists
+
+    def _sync(self) -> None:
+        if self._unsynced:
+            self._unsynced = False
+            sync_filesystem(self.parts)
 
     def flush(self) -> None:
         """Wait until every part handed to :meth:`write` is on disk.
@@ -234,6 +274,8 @@ class PartStore:
         StorageError
             A part could not be written (one line: the path and the cause).
         """
+        if self._thread is not None:
+            self._queue.put(_SYNC)
         self._queue.join()
         if self._error is not None:
             raise self._error
