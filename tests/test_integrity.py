@@ -404,3 +404,22 @@ def test_track_refuses_a_disk_without_room_for_its_samples(tmp_path, monkeypatch
     assert len(lines) == 1 and f"cannot write {out}" in lines[0] and "MB free; nothing was written" in lines[0]
     assert "Traceback" not in r.output
     assert not out.exists() and seen == [out]  # measured on the session's own folder, then removed
+
+
+@pytest.mark.parametrize("kind", ["bytes", "memoryview", "str"])
+def test_atomic_write_in_pieces_gives_the_bytes_back(tmp_path, monkeypatch, kind):
+    """Large outputs are handed to write(2) in pieces (one 30 MB write stalled 0.2-0.6 s on ext4 here);
+    the file holds exactly the data, whatever its type and however it divides into pieces."""
+    import io
+
+    import numpy as np
+
+    import piezoctl.io.atomic as atomic
+
+    monkeypatch.setattr(atomic, "WRITE_CHUNK_BYTES", 1000)
+    raw = np.random.default_rng(7).bytes(10_500)
+    data = {"bytes": raw, "memoryview": io.BytesIO(raw).getbuffer(), "str": raw.hex()}[kind]
+    atomic.atomic_write(tmp_path / "f", data)
+    expected = raw.hex().encode() if kind == "str" else raw
+    assert (tmp_path / "f").read_bytes() == expected
+    assert [p.name for p in tmp_path.iterdir()] == ["f"]

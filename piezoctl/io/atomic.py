@@ -46,6 +46,9 @@ from piezoctl.errors import ConfigError, StorageError
 TMP_TAG = ".tmp-"
 STAGE_TAG = ".partial-"
 MARKER = ".piezoctl-stage"
+#: Largest piece handed to one write(2).  Measured on this project's VM (ext4): one 30 MB write
+#: stalled 0.2-0.6 s in 5 of 11 tries, the same bytes in 1 MiB pieces in none of 11 (~0.01 s each).
+WRITE_CHUNK_BYTES = 1 << 20
 #: A staging folder or temporary file from another host is swept when older than this, s.
 STALE_AFTER_S = 24 * 3600.0
 #: What a run folder of an earlier version could hold (a staging folder without marker is swept
@@ -163,7 +166,9 @@ def atomic_write(path: Path, data: bytes | bytearray | memoryview | str, *, show
     raw = data.encode() if isinstance(data, str) else data
     try:
         with open(tmp, "wb") as fh:
-            fh.write(raw)
+            view = memoryview(raw).cast("B")
+            for start in range(0, len(view), WRITE_CHUNK_BYTES):
+                fh.write(view[start:start + WRITE_CHUNK_BYTES])
             if durable:
                 fh.flush()
                 os.fsync(fh.fileno())
