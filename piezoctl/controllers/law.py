@@ -130,15 +130,35 @@ def composite_law(p, s, mem, h1, x, xd, dxd, ddxd):
     operations), which leaves the per-sample chain shorter; the parts come back
     as values, not through an array argument (an array handed to an inlined
     kernel costs a reference-count increment and decrement, atomic, every sample).
+    The state ``s`` is read and written here; the law itself is :func:`composite_pure`.
+    """
+    k = int(s[S_K])
+    u, u1, u2, u3, d_hat, f_hat, r, z = composite_pure(p, s[S_Z], s[S_XPREV], k, mem, h1, x, xd, dxd, ddxd)
+    s[S_Z] = z
+    s[S_XPREV] = x
+    s[S_K] = k + 1
+    return u, u1, u2, u3, d_hat, f_hat, r
+
+
+@njit(cache=True, inline="always")
+def composite_pure(p, z, x_prev, k, mem, h1, x, xd, dxd, ddxd):
+    """One sample of the law with its state as values: ``(u, u1, u2, u3, d̂, f̂, r, z_next)``.
+
+    ``z`` is the observer state (V/s^2), ``x_prev`` the previous reading (V)
+    and ``k`` the sample index; the next state is ``(z_next, x, k + 1)``.  Only
+    the learning memory ``mem`` is an array (its slot one period back is read,
+    this sample's written).  The fused loop keeps the state in registers: held
+    in an array, every sample stored it and loaded it back on the loop's
+    critical path (the arrays may alias as far as the compiler knows), ~7 %
+    of a 5-s run.
     """
     a1, a2, b = p[C_A1], p[C_A2], p[C_B]
     alpha, lam, k1, kq, kp = p[C_ALPHA], p[C_LAM], p[C_K1], p[C_KQ], p[C_KP]
     dt, nper, kappa = p[C_DT], p[C_N], p[C_KAPPA]
-    k = int(s[S_K])
-    dx = 0.0 if k == 0 else (x - s[S_XPREV]) / dt  # eq 9's δx, as a backward difference (causal)
+    dx = 0.0 if k == 0 else (x - x_prev) / dt  # eq 9's δx, as a backward difference (causal)
     e = x - xd  # eq 10
     r = dx - dxd + alpha * e  # eq 14 with eq 11: r = δe + α e
-    d_hat = s[S_Z] + k1 * r  # eq 22
+    d_hat = z + k1 * r  # eq 22
     # The model-based terms shared by eq 17, 19 and 23: a1 δx + a2 x - α δx + α δx_d + δ²x_d.
     base = a1 * dx + a2 * x - alpha * dx + alpha * dxd + ddxd
     h_ff = b * kappa * h1  # eq 7: h = b |Ain|/|Aout| H(x, t_k, ω), H of eq 6
@@ -175,7 +195,5 @@ def composite_law(p, s, mem, h1, x, xd, dxd, ddxd):
     u2 = -h_ff / b  # eq 20: -|Ain|/|Aout| H
     u3 = kq * f_hat / b  # eq 21
     u = u1 + u2 + u3  # eq 18 (= eq 17)
-    s[S_Z] += dt * k1 * (base - h_ff - b * u - d_hat)  # eq 23: z_{k+1} = z_k + ΔT δz_k (forward Euler)
-    s[S_XPREV] = x
-    s[S_K] = k + 1
-    return u, u1, u2, u3, d_hat, f_hat, r
+    z += dt * k1 * (base - h_ff - b * u - d_hat)  # eq 23: z_{k+1} = z_k + ΔT δz_k (forward Euler)
+    return u, u1, u2, u3, d_hat, f_hat, r, z

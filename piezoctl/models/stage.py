@@ -165,8 +165,14 @@ def quantize(v, lsb, lo, hi):
 @njit(cache=True, inline="always")
 def stage_measure(p, xv, noise):
     """ADC reading of the position ``xv[0]`` plus ``noise`` (V)."""
+    return measure(p, xv[0], noise)
+
+
+@njit(cache=True, inline="always")
+def measure(p, x, noise):
+    """ADC reading of the position ``x`` (sensor V) plus ``noise`` (V)."""
     # The sensor's volts, as eq 4 maps them (1 V = 10 µm).
-    return quantize(xv[0] + noise, p[P_ADC_LSB], p[P_ADC_LO], p[P_ADC_HI])
+    return quantize(x + noise, p[P_ADC_LSB], p[P_ADC_LO], p[P_ADC_HI])
 
 
 @njit(cache=True, inline="always")
@@ -193,6 +199,17 @@ def stage_apply_drift(p, xv, play, weights, thresholds, u_cmd, drift):
     It depends on time alone, so the fused loop evaluates it for every sample
     in a pass of its own (same values), off the per-sample chain.
     """
+    u, xv[0], xv[1] = stage_advance(p, xv[0], xv[1], play, weights, thresholds, u_cmd, drift)
+    return u
+
+
+@njit(cache=True, inline="always")
+def stage_advance(p, x, v, play, weights, thresholds, u_cmd, drift):
+    """:func:`stage_apply_drift` with the state ``[x, x']`` as values: ``(u applied, x_next, x'_next)``.
+
+    The play outputs ``play`` are still updated in place.  The fused loop keeps
+    x and x' in registers instead of storing and reloading them every sample.
+    """
     u = quantize(u_cmd, p[P_DAC_LSB], p[P_DAC_LO], p[P_DAC_HI])
     if u < p[P_AMP_LO]:
         u = p[P_AMP_LO]
@@ -200,11 +217,9 @@ def stage_apply_drift(p, xv, play, weights, thresholds, u_cmd, drift):
         u = p[P_AMP_HI]
     g = play_step(p[P_W0], weights, thresholds, play, u)  # Γ[u]: b Γ[u] = b u + h(x, t) of eq 3
     w = p[P_B] * g + p[P_D0] + drift  # eq 3's right side; d(t) = d0 + d1 sin(ω_d t) of eq 60
-    x, v = xv[0], xv[1]
     # eq 3 over one sample, w held: [x, x']_{k+1} = Φ [x, x']_k + Γ w (exact ZOH of eq 3; cf. eq 8).
-    xv[0] = p[P_PHI00] * x + p[P_PHI01] * v + p[P_G0] * w
-    xv[1] = p[P_PHI10] * x + p[P_PHI11] * v + p[P_G1] * w
-    return u
+    return (u, p[P_PHI00] * x + p[P_PHI01] * v + p[P_G0] * w,
+            p[P_PHI10] * x + p[P_PHI11] * v + p[P_G1] * w)
 
 
 #: The open-loop drive's signature, for its ahead-of-time compiled copy (:mod:`piezoctl.jit.aot`).

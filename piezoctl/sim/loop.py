@@ -2,10 +2,10 @@
 
 This is the product's inner loop.  It calls the same numba kernels as the
 step objects (:class:`~piezoctl.controllers.composite.CompositeController`,
-:class:`~piezoctl.models.stage.VirtualStage`): the laws ``composite_law`` /
-``pid_law`` that their ``composite_step`` / ``pid_step`` wrap, and the stage's
-``stage_measure`` / ``stage_apply_drift``, so a simulation and a sample-by-sample
-session compute the same numbers (tests/test_closed_loop.py checks it bit for
+:class:`~piezoctl.models.stage.VirtualStage`): the laws ``composite_pure`` (under
+``composite_law``/``composite_step``) and ``pid_law`` (under ``pid_step``), and the
+stage's ``measure``/``stage_advance`` (under ``stage_measure``/``stage_apply_drift``),
+so a simulation and a sample-by-sample session compute the same numbers (tests/test_closed_loop.py checks it bit for
 bit, tests/test_kernel_reference.py against a plain-Python chain).  Compiling the
 loop as a whole removes the Python call overhead: `make bench` measures under
 0.1 µs a step for the loop, against 0.65 µs for one call of the step object alone.
@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from piezoctl.controllers.law import PARTS, composite_law, composite_step  # noqa: F401  (composite_step: the step kernel)
+from piezoctl.controllers.law import PARTS, S_K, S_XPREV, S_Z, composite_pure, composite_step  # noqa: F401  (composite_step: the step kernel)
 from piezoctl.controllers.pid import pid_law, pid_step  # noqa: F401  (pid_step: the step kernel)
 from piezoctl.controllers.protocol import KERNEL_COMPOSITE, KERNEL_PID  # noqa: F401  (kernel_id values)
 from piezoctl.jit import njit
-from piezoctl.models.stage import P_DT, drift_term, stage_apply_drift, stage_measure
+from piezoctl.models.stage import P_DT, drift_term, measure, stage_advance
 from piezoctl.models.static import phase_lookup
 
 # Controller kernels by ``kernel_id`` (defined once, in controllers.protocol).  An integer switch,
@@ -67,16 +67,23 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
         for k in range(n):
             h1[k] = phase_lookup(table, phase[k])
     six = parts_out.shape[0] >= len(PARTS)  # (6, K) as documented; never written out of bounds
+    # The stage's [x, x'] and the composite law's state live in registers for the whole loop (see
+    # composite_pure), written back at the end; the PID's state stays in its array.
+    x, v = xv[0], xv[1]
+    z, x_prev, kc = cs[S_Z], cs[S_XPREV], int(cs[S_K])
+    done = n
     for k in range(n):
-        y = stage_measure(sp, xv, noise[k])
-        xt = xv[0]
+        y = measure(sp, x, noise[k])
         if pid:
             u, p0, p1, p2, p3, p4, p5 = pid_law(cp, cs, y, xd[k])
         else:
-            u, p0, p1, p2, p3, p4, p5 = composite_law(cp, cs, mem, h1[k], y, xd[k], dxd[k], ddxd[k])
-        if not np.isfinite(u) or abs(xv[0]) > DIVERGED_V:
-            return k
-        ua = stage_apply_drift(sp, xv, play, weights, thresholds, u, drift[k])
+            u, p0, p1, p2, p3, p4, p5, z = composite_pure(cp, z, x_prev, kc, mem, h1[k], y, xd[k], dxd[k], ddxd[k])
+            x_prev, kc = y, kc + 1
+        if not np.isfinite(u) or abs(x) > DIVERGED_V:
+            done = k
+            break
+        xt = x
+        ua, x, v = stage_advance(sp, x, v, play, weights, thresholds, u, drift[k])
         x_out[k] = y
         xt_out[k] = xt
         u_out[k] = u
@@ -88,4 +95,7 @@ def closed_loop(kernel_id, sp, weights, thresholds, xv, play, noise,
             parts_out[3, k] = p3
             parts_out[4, k] = p4
             parts_out[5, k] = p5
-    return n
+    xv[0], xv[1] = x, v
+    if not pid:
+        cs[S_Z], cs[S_XPREV], cs[S_K] = z, x_prev, kc
+    return done
