@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Annotated
@@ -11,7 +12,7 @@ import typer
 from piezoctl.cli.app import ConfigArg, app, bounded, fail, load
 from piezoctl.cli.check import warn_if_unstable
 from piezoctl.cli.progress import make_progress
-from piezoctl.cli.report import write_report_or_warn
+from piezoctl.cli.report_ahead import ReportAhead
 from piezoctl.errors import PiezoctlError
 
 
@@ -82,6 +83,23 @@ def compare(
     computes only the runs that are missing.  Exit code 1 when a run diverged,
     saturated or exceeded its MAE threshold.
     """
+    with ReportAhead(quiet or as_json) if report else contextlib.nullcontext() as ahead:
+        result = _compare(config, omega, controllers, duration, sets, scheduler, workers, traces, fail_above,
+                          hysteresis, out, quiet, as_json)
+        if ahead is not None:
+            try:
+                ahead.write(result.out)
+            except KeyboardInterrupt:
+                typer.echo(f"interrupted: the compare's data is kept; `piezoctl report {result.out}` writes "
+                           "its report", err=True)
+                raise typer.Exit(code=130) from None
+    if not result.ok:
+        raise typer.Exit(code=1)
+
+
+def _compare(config, omega, controllers, duration, sets, scheduler, workers, traces, fail_above, hysteresis, out,
+             quiet: bool, as_json: bool):
+    """The compare itself and what it prints (the report follows in :func:`compare`)."""
     from piezoctl.cli.options import with_options
 
     progress = make_progress("compare", "runs", quiet or as_json)
@@ -108,10 +126,7 @@ def compare(
         typer.echo(str(result.out))
     else:
         _print_summary(result)
-    if report:
-        write_report_or_warn(result.out, quiet=quiet or as_json)
-    if not result.ok:
-        raise typer.Exit(code=1)
+    return result
 
 
 def _run(cfg, origins, hysteresis: Path | None, out: Path | None, progress, warn: bool, remote_ok: bool):
