@@ -109,7 +109,7 @@ def test_full_disk_in_compare_is_one_line_and_keeps_the_finished_parts(tmp_path,
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     def open_full_for_parts(path, mode="r", *a, **k):  # the disk fills up when a part file is written
-        fh = builtins.open(path, mode, *a, **k)
+        fh = builtins.open(path, mode, *a, **k)  # noqa: SIM115  (closed by Full or by the caller)
         return Full(fh) if "/parts/" in str(path) and "w" in mode else fh
 
     monkeypatch.setattr(atomic, "open", open_full_for_parts, raising=False)

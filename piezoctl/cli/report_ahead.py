@@ -1,20 +1,20 @@
-"""``compare``'s report, drawn by a process forked when the compare starts.
+"""The report of ``compare`` and ``simulate``, drawn by a process forked when the command starts.
 
 A report first imports matplotlib and the figure modules (~0.4 s of one core)
-and only then draws.  A compare that ends with its report would pay that
+and only then draws.  A command that ends with its report would pay that
 import after its runs, while the second core sat idle through them.  So
-:class:`ReportAhead` forks a process before the compare starts: it imports
-the report's modules while the runs compute, then waits.  When the compare
-has written its folder, :meth:`ReportAhead.write` hands it the folder; it
-writes the report exactly as ``piezoctl report`` does (its own pool of
-forked workers), from the files alone.
+:class:`ReportAhead` forks a process before the command's work starts: it
+imports the report's modules while the runs compute, then waits.  When the
+command has written its folder, :meth:`ReportAhead.write` hands it the
+folder; the helper writes the report exactly as ``piezoctl report`` does (its
+own pool of forked workers), from the files alone.
 
 Everything the report says comes back through a pipe, one line a message:
-its progress, the page written or why there is none.  The compare's process
+its progress, the page written or why there is none.  The command's process
 prints them, so stdout, stderr and ``--quiet`` behave as for an in-process
-report.  The helper exits when the compare's process goes away (the pipe
+report.  The helper exits when the command's process goes away (the pipe
 closes) or is killed (it watches its parent, as pool workers do).  Where
-processes cannot be forked, the report is written in this process, as before.
+processes cannot be forked, the report is written in this process.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ from piezoctl.cli.progress import make_progress
 
 
 class ReportAhead:
-    """A forked process that prepares a compare's report while the compare runs.
+    """A forked process that prepares a run folder's report while the command computes it.
 
-    Use as a context manager around the compare; call :meth:`write` once its
+    Use as a context manager around the command's work; call :meth:`write` once its
     folder is complete.  Leaving the block without :meth:`write` (an error,
     Ctrl-C) stops the helper.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
@@ -11,6 +12,7 @@ import typer
 from piezoctl.cli.app import ConfigArg, ControllerName, ControllerOpt, OmegaOpt, OutOpt, app, bounded, fail, load
 from piezoctl.cli.check import warn_if_memory_grows, warn_if_unstable
 from piezoctl.cli.progress import make_progress
+from piezoctl.cli.report_ahead import ReportAhead
 from piezoctl.errors import PiezoctlError
 
 
@@ -94,6 +96,19 @@ def simulate(
                                          help="Write report.html and figures/ into the run folder.")] = True,
 ) -> None:
     """Run one closed-loop tracking run on the virtual stage; prints the MAE and writes traces.h5."""
+    with ReportAhead(quiet=False) if report else contextlib.nullcontext() as ahead:
+        folder = _simulate(config, controller.value, omega, duration, hysteresis, out)
+        if ahead is not None:
+            try:
+                ahead.write(folder)
+            except KeyboardInterrupt:
+                typer.echo(f"interrupted: {folder} is kept; `piezoctl report {folder}` writes its report", err=True)
+                raise typer.Exit(code=130) from None
+
+
+def _simulate(config, controller: str, omega: float | None, duration: float | None, hysteresis: Path | None,
+              out: Path | None) -> Path:
+    """The run itself and what it prints; returns its folder (the report follows in :func:`simulate`)."""
     from piezoctl.experiment.calibrate import load_or_calibrate
     from piezoctl.io.rundir import check_new_dir, default_run_dir
     from piezoctl.sim.run_folder import write_tracking_folder
@@ -104,12 +119,12 @@ def simulate(
         if out is not None:
             check_new_dir(out)  # before computing: a bad --out costs nothing
         cfg, text = load(config)
-        warn_if_unstable(cfg, controller.value)
+        warn_if_unstable(cfg, controller)
         w = cfg.reference.omega_rad_s[0] if omega is None else omega
-        warn_if_memory_grows(cfg, controller.value, w)
+        warn_if_memory_grows(cfg, controller, w)
         table, origin = load_or_calibrate(cfg, hysteresis)
-        result = run_tracking(cfg, controller.value, w, table, duration)
-        folder = target = out or default_run_dir(cfg.source, controller.value, f"w{w:g}")
+        result = run_tracking(cfg, controller, w, table, duration)
+        folder = target = out or default_run_dir(cfg.source, controller, f"w{w:g}")
         write_tracking_folder(folder, text, [result], kind="simulate", hysteresis=table,
                               extra_attrs={"feedforward": origin})
     except PiezoctlError as exc:
@@ -120,25 +135,11 @@ def simulate(
                    "interrupted: nothing was written", err=True)
         raise typer.Exit(code=130) from None
     m = result.metrics
-    typer.echo(f"{controller.value} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
+    typer.echo(f"{controller} at {w:g} rad/s, {result.attrs['duration_s']:g} s: "
                f"MAE = {m.mae_um:.4f} µm (last period {m.mae_last_period_um:.4f} µm, "
                f"max |e| {m.max_abs_e_um:.3f} µm), u in {m.u_min_v:.2f}..{m.u_max_v:.2f} V")
     if m.mae_true_um is not None:
         typer.echo(f"  (MAE of the ADC reading; of the true, noise-free position: {m.mae_true_um:.4f} µm, "
                    f"last period {m.mae_true_last_period_um:.4f} µm)")
     typer.echo(f"wrote {folder}")
-    if report:
-        write_report_or_warn(folder)
-
-
-def write_report_or_warn(folder: Path, echo: bool = True) -> None:
-    """Add report.html to a finished run folder; a failure warns (stderr) and keeps the run's data."""
-    from piezoctl.report import write_report
-
-    try:
-        page = write_report(folder)
-    except PiezoctlError as exc:
-        typer.echo(f"warning: no report for {folder}: {exc}", err=True)
-        return
-    if echo:
-        typer.echo(f"wrote {page}")
+    return folder
