@@ -408,7 +408,7 @@ def test_track_refuses_a_disk_without_room_for_its_samples(tmp_path, monkeypatch
 
 @pytest.mark.parametrize("kind", ["bytes", "memoryview", "str"])
 def test_atomic_write_in_pieces_gives_the_bytes_back(tmp_path, monkeypatch, kind):
-    """Large outputs are handed to write(2) in pieces (one 30 MB write stalled 0.2-0.6 s on ext4 here);
+    """Large outputs are handed to write(2) in pieces (large writes stalled 0.3-0.7 s per 30 MB here);
     the file holds exactly the data, whatever its type and however it divides into pieces."""
     import io
 

@@ -46,9 +46,10 @@ from piezoctl.errors import ConfigError, StorageError
 TMP_TAG = ".tmp-"
 STAGE_TAG = ".partial-"
 MARKER = ".piezoctl-stage"
-#: Largest piece handed to one write(2).  Measured on this project's VM (ext4): one 30 MB write
-#: stalled 0.2-0.6 s in 5 of 11 tries, the same bytes in 1 MiB pieces in none of 11 (~0.01 s each).
-WRITE_CHUNK_BYTES = 1 << 20
+#: Largest piece handed to one write(2).  A large write makes the kernel (6.18, ext4) put the data in
+#: large page-cache folios, and allocating those stalled on this project's VM: 30 MB written in 1 MiB
+#: pieces took 0.5-0.7 s in most tries (256 KiB: up to 0.38 s), in 64 KiB pieces 0.010-0.019 s in 5 of 5.
+WRITE_CHUNK_BYTES = 64 << 10
 #: A staging folder or temporary file from another host is swept when older than this, s.
 STALE_AFTER_S = 24 * 3600.0
 #: What a run folder of an earlier version could hold (a staging folder without marker is swept
