@@ -62,6 +62,8 @@ H5_DIGEST = "h5_sha256"
 SYNC_EVERY_S = 1.0
 #: Queued to the writer thread: make the parts written so far durable.
 _SYNC = object()
+#: Queued to the writer thread by close(): sync, then end the thread.
+_STOP = object()
 __all__ = ["IDENTITY_FILE", "PartStore", "atomic_write", "differences", "json_text"]
 
 
@@ -158,10 +160,11 @@ class PartStore:
             raise storage_error(exc, self.parts) from None
 
     def close(self) -> None:
-        """Write the parts still queued and make them durable, then release the folder's lock."""
+        """Write the parts still queued and make them durable, end the writer, release the folder's lock."""
         if self._thread is not None:
-            self._queue.put(_SYNC)
-            self._queue.join()
+            self._queue.put(_STOP)
+            self._thread.join()
+            self._thread = None
         if not self._lock.closed:
             self._lock.close()
 
@@ -239,7 +242,7 @@ class PartStore:
             item = self._queue.get()
             try:
                 if self._error is None:
-                    if item is _SYNC:
+                    if item is _SYNC or item is _STOP:
                         self._sync()
                     else:
                         self._write_part(*item)
@@ -250,6 +253,8 @@ class PartStore:
                 self._error = exc
             finally:
                 self._queue.task_done()
+            if item is _STOP:
+                return
 
     def _write_part(self, record: dict, h5: bytes | None) -> None:
         key = record["key"]
