@@ -163,9 +163,9 @@ def test_sync_filesystem_makes_the_parts_durable_once_per_group(tmp_path, monkey
         store.flush()  # nothing new: no second sync
         assert len(syncs) == 1
         assert sorted(store.done([f"k{i:02d}" for i in range(20)])) == [f"k{i:02d}" for i in range(20)]
-    import threading
-
-    assert store._thread is None and "piezoctl-parts" not in {t.name for t in threading.enumerate()}  # ended
+        writer = store._thread
+        assert writer is not None and writer.is_alive()
+    assert not writer.is_alive() and store._thread is None  # close() ended the writer thread
     reopened = PartStore(tmp_path / "c", {"kind": "test"})  # read back from the files, digests checked
     try:
         assert len(reopened.done([f"k{i:02d}" for i in range(20)])) == 20 and not reopened.damaged
