@@ -14,6 +14,7 @@ import os
 
 import pytest
 from conftest import PAPER
+from test_track_signals import pid_alive
 from typer.testing import CliRunner
 
 import piezoctl.report as report_pkg
@@ -23,14 +24,6 @@ from piezoctl.errors import DataError
 
 pytestmark = pytest.mark.skipif(not _can_fork(), reason="the helper needs fork and two cores")
 SMALL = ("compare", str(PAPER), "-c", "emk,proposed", "-w", "30", "-d", "0.2", "--scheduler", "serial")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
 
 
 def test_the_report_is_written_by_the_helper_with_its_progress(tmp_path, monkeypatch):
@@ -82,8 +75,20 @@ def test_a_helper_that_dies_is_one_warning(tmp_path, monkeypatch):
 def test_no_helper_outlives_a_compare_that_fails(tmp_path):
     with ReportAhead(quiet=True) as ahead:
         pid = ahead.pid
-        assert pid is not None and _alive(pid)
-    assert not _alive(pid)  # stopped and reaped without a folder to report on
+        assert pid is not None and pid_alive(pid)
+    assert not pid_alive(pid)  # stopped and reaped without a folder to report on
     r = CliRunner().invoke(app, [*SMALL, "--out", str(tmp_path / "cmp"), "--set", "proposed.kp=-1"])
     assert r.exit_code == 2 and "error:" in r.output
     assert not (tmp_path / "cmp" / "report.html").exists()
+
+
+def test_ctrl_c_while_the_report_is_drawn_is_exit_130_and_keeps_the_data(tmp_path, monkeypatch):
+    def interrupted(self, folder):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ReportAhead, "_write", interrupted)
+    out = tmp_path / "cmp"
+    r = CliRunner().invoke(app, [*SMALL, "--out", str(out)])
+    assert r.exit_code == 130, r.output
+    assert f"interrupted: {out} is kept; `piezoctl report {out}` writes its report" in r.stderr
+    assert (out / "traces.h5").exists() and (out / "mae.csv").exists()

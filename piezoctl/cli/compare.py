@@ -87,12 +87,7 @@ def compare(
         result = _compare(config, omega, controllers, duration, sets, scheduler, workers, traces, fail_above,
                           hysteresis, out, quiet, as_json)
         if ahead is not None:
-            try:
-                ahead.write(result.out)
-            except KeyboardInterrupt:
-                typer.echo(f"interrupted: the compare's data is kept; `piezoctl report {result.out}` writes "
-                           "its report", err=True)
-                raise typer.Exit(code=130) from None
+            ahead.write(result.out)
     if not result.ok:
         raise typer.Exit(code=1)
 

@@ -66,7 +66,18 @@ class ReportAhead:
         self._stop()
 
     def write(self, folder: Path) -> None:
-        """Write ``folder``'s report (in the helper when there is one) and print what it says."""
+        """Write ``folder``'s report (in the helper when there is one) and print what it says.
+
+        Ctrl-C while it is drawn ends the command with exit code 130 and one
+        line: the folder's data is kept, and ``piezoctl report`` writes the report.
+        """
+        try:
+            self._write(folder)
+        except KeyboardInterrupt:
+            typer.echo(f"interrupted: {folder} is kept; `piezoctl report {folder}` writes its report", err=True)
+            raise typer.Exit(code=130) from None
+
+    def _write(self, folder: Path) -> None:
         from piezoctl.cli.report import write_report_or_warn
 
         if self.pid is None:

@@ -99,11 +99,7 @@ def simulate(
     with ReportAhead(quiet=False) if report else contextlib.nullcontext() as ahead:
         folder = _simulate(config, controller.value, omega, duration, hysteresis, out)
         if ahead is not None:
-            try:
-                ahead.write(folder)
-            except KeyboardInterrupt:
-                typer.echo(f"interrupted: {folder} is kept; `piezoctl report {folder}` writes its report", err=True)
-                raise typer.Exit(code=130) from None
+            ahead.write(folder)
 
 
 def _simulate(config, controller: str, omega: float | None, duration: float | None, hysteresis: Path | None,
