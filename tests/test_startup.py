@@ -109,7 +109,7 @@ def test_kernels_become_numba_dispatchers_in_every_module_that_named_them():
     from piezoctl.sim.warmup import kernels_loaded, prepare, warm
 
     warm(ahead=False)
-    for value in (loop.composite_step, law.composite_step, law.delayed):
+    for value in (loop.composite_pure, law.composite_step, law.interpolated):
         assert not isinstance(value, LazyKernel)
         assert hasattr(value, "signatures")  # a numba dispatcher
     # the entry kernel stays lazy (so it can load its compiled copy), its JIT made and cached

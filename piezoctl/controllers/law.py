@@ -81,17 +81,6 @@ def interpolated(mem, slot, frac):
 
 
 @njit(cache=True, inline="always")
-def delayed(mem, pos):
-    """f̂ at the fractional sample index ``pos`` (< current k), interpolated linearly.
-
-    Indices before 0 were never written and read as 0 (the buffer is longer
-    than the reach back, so they map to unwritten slots).
-    """
-    i0 = int(np.floor(pos))
-    return interpolated(mem, ring_index(i0, mem.size), pos - i0)
-
-
-@njit(cache=True, inline="always")
 def composite_step(p, s, mem, table, x, xd, dxd, ddxd, phase, parts):
     """One sample of the composite law; returns u (amplifier-input V).
 
@@ -176,7 +165,8 @@ def composite_pure(p, z, x_prev, k, mem, h1, x, xd, dxd, ddxd):
             s0 = ring_index(i0, m)  # the one modulo of the step; the other slots are offsets from it
             if qm == 0:
                 f_del = interpolated(mem, s0, pos - i0)  # f̂(x, t_k - NΔT)
-            else:  # Q[f̂](t_k - NΔT): the optional zero-phase Q-filter (not in the paper)
+            else:  # Q[f̂](t_k - NΔT): the optional zero-phase Q-filter (not in the paper); taps before
+                # sample 0 land on slots never written, which read 0 (the ring is longer than the reach back)
                 f_del = 0.0
                 for j in range(-qm, qm + 1):
                     pj = pos + j

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from piezoctl.controllers.law import PARTS, S_K, S_XPREV, S_Z, composite_pure, composite_step  # noqa: F401  (composite_step: the step kernel)
-from piezoctl.controllers.pid import pid_law, pid_step  # noqa: F401  (pid_step: the step kernel)
+from piezoctl.controllers.law import PARTS, S_K, S_XPREV, S_Z, composite_pure
+from piezoctl.controllers.pid import pid_law
 from piezoctl.controllers.protocol import KERNEL_COMPOSITE, KERNEL_PID  # noqa: F401  (kernel_id values)
 from piezoctl.jit import njit
 from piezoctl.models.stage import P_DT, drift_term, measure, stage_advance
