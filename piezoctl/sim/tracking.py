@@ -16,7 +16,7 @@ import numpy as np
 
 from piezoctl.config.budget import check_run_size
 from piezoctl.config.loader import gain_set
-from piezoctl.config.schema import Config, ReferenceConfig
+from piezoctl.config.schema import Config, GainSet, ReferenceConfig
 from piezoctl.controllers.composite import make_controller
 from piezoctl.controllers.law import PARTS
 from piezoctl.errors import ConfigError, SimulationError
@@ -159,20 +159,26 @@ def run_closed_loop(stage: VirtualStage, ctrl, rs: ReferenceSamples, x_true: np.
         Samples completed; less than K if the loop diverged.
     """
     n = rs.x_d.size
-    h = stage.physics.hysteresis
     # Not zeroed first: the loop writes every sample it completes (only a diverged run's tail is cleared).
     x, u, ua = np.empty(n), np.empty(n), np.empty(n)
     parts = np.empty((len(PARTS), n))
     xt = np.empty(n) if x_true is None else x_true
-    noise = stage.noise(n, shared=True)  # only read by the loop: no copy of a kept draw
-    done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, noise,
-                       ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
-                       rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts, xt)
+    done = _fused(stage, ctrl, rs, x, u, ua, parts, xt)
     if done < n:
         for a in (x, u, ua, parts.T) + ((xt,) if x_true is None else ()):
             a[done:] = 0.0
+    return x, u, ua, parts, done
+
+
+def _fused(stage: VirtualStage, ctrl, rs: ReferenceSamples, x, u, ua, parts, xt) -> int:
+    """The fused loop over ``rs`` into the given output arrays; advances the stage's clock; samples done."""
+    h = stage.physics.hysteresis
+    noise = stage.noise(rs.x_d.size, shared=True)  # only read by the loop: no copy of a kept draw
+    done = int(closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play, noise,
+                           ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
+                           rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts, xt))
     stage.k += done
-    return x, u, ua, parts, int(done)
+    return done
 
 
 @dataclass(frozen=True)
@@ -181,6 +187,7 @@ class _Run:
 
     n: int
     dt_s: float
+    gains: GainSet
     ref: PeriodicReference
     rs: ReferenceSamples
     stage: VirtualStage
@@ -202,7 +209,7 @@ def _set_up(cfg: Config, controller: str, omega_rad_s: float, hysteresis: Static
     rs = sampled_reference(cfg.reference, ref, n, dt)
     stage = VirtualStage(build_stage_physics(cfg.stage, dt), seed=cfg.stage.seed)
     ctrl = make_controller(gains, cfg.model, dt, ref.period_s, hysteresis, cfg.stage.amplifier_input_v)
-    return _Run(n, dt, ref, rs, stage, ctrl)
+    return _Run(n, dt, gains, ref, rs, stage, ctrl)
 
 
 def _check_done(run: _Run, done: int, controller: str, omega_rad_s: float) -> None:
@@ -258,7 +265,7 @@ def run_tracking(
     traces = {"t": rs.t_s.copy(), "x_d": xd_um, "x": x_um, "e": e_um, "x_true": xt_um, "u": u, "u_applied": ua}
     for name in ctrl.part_names:
         traces[name] = parts[PARTS.index(name)]
-    g = gain_set(cfg, controller)
+    g = run.gains
     attrs = {
         "controller": controller,
         "omega_rad_s": float(omega_rad_s),
@@ -330,11 +337,7 @@ def run_summary(cfg: Config, controller: str, omega_rad_s: float, hysteresis: St
     run = _set_up(cfg, controller, omega_rad_s, hysteresis, duration_s)
     n, rs, ctrl, stage = run.n, run.rs, run.ctrl, run.stage
     x, u, ua, parts, xt, e, et, tmp = _WORKSPACE.get(n)
-    h = stage.physics.hysteresis
-    done = closed_loop(ctrl.kernel_id, stage.params, h.weights, h.thresholds_v, stage.xv, stage.play,
-                       stage.noise(n, shared=True), ctrl.params, ctrl.state, ctrl.memory, ctrl.table,
-                       rs.x_d, rs.dx_d, rs.ddx_d, rs.phase_rad, x, u, ua, parts, xt)
-    _check_done(run, int(done), controller, omega_rad_s)
+    _check_done(run, _fused(stage, ctrl, rs, x, u, ua, parts, xt), controller, omega_rad_s)
     # The arithmetic of run_tracking, in place: e = x·UM - x_d·UM, e_true = x_true·UM - x_d·UM (µm).
     np.multiply(rs.x_d, UM_PER_V, out=tmp)
     np.subtract(np.multiply(x, UM_PER_V, out=e), tmp, out=e)
