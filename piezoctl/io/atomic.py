@@ -29,6 +29,7 @@ the cause, which the command line prints without a traceback.
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import os
 import re
@@ -118,21 +119,17 @@ def sync_filesystem(path: Path) -> None:
         os.close(fd)
 
 
-_SYNCFS: list = []
-
-
+@functools.cache
 def _syncfs():
     """libc's ``syncfs`` (loaded once), or None where there is none."""
-    if not _SYNCFS:
-        try:
-            import ctypes
+    try:
+        import ctypes
 
-            fn = ctypes.CDLL(None, use_errno=True).syncfs
-            fn.argtypes = [ctypes.c_int]
-            _SYNCFS.append(fn)
-        except (OSError, AttributeError):
-            _SYNCFS.append(None)
-    return _SYNCFS[0]
+        fn = ctypes.CDLL(None, use_errno=True).syncfs
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int]
+    return fn
 
 
 def tmp_name(path: Path) -> Path:

@@ -47,7 +47,7 @@ DATASET_OPTIONS: dict = {"compression": "gzip", "compression_opts": 4, "shuffle"
 RAW_OPTIONS: dict = {"fletcher32": True}
 #: gzip is kept where a probe compresses to at most this fraction of its size.
 COMPRESS_BELOW = 0.7
-#: Samples probed from the start of a dataset by :func:`dataset_options`.
+#: Samples :func:`dataset_options` probes, in four blocks spread over the dataset.
 PROBE_SAMPLES = 4096
 
 
