@@ -58,7 +58,12 @@ def write_report_or_warn(folder: Path, quiet: bool = False) -> None:
     try:
         page = build_report(folder, progress=make_progress("report", "figures", quiet))
     except PiezoctlError as exc:
-        typer.echo(f"warning: no report for {folder}: {exc}", err=True)
+        warn_no_report(folder, str(exc))
         return
     if not quiet:
         typer.echo(f"wrote {page}")
+
+
+def warn_no_report(folder: Path, why: str) -> None:
+    """The one warning of a run folder left without its report (its data is kept)."""
+    typer.echo(f"warning: no report for {folder}: {why}", err=True)

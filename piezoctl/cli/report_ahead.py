@@ -28,6 +28,7 @@ from pathlib import Path
 import typer
 
 from piezoctl.cli.progress import make_progress
+from piezoctl.cli.report import warn_no_report, write_report_or_warn
 
 
 class ReportAhead:
@@ -78,8 +79,6 @@ class ReportAhead:
             raise typer.Exit(code=130) from None
 
     def _write(self, folder: Path) -> None:
-        from piezoctl.cli.report import write_report_or_warn
-
         if self.pid is None:
             write_report_or_warn(folder, quiet=self.quiet)
             return
@@ -94,8 +93,7 @@ class ReportAhead:
                 for line in back:
                     said = self._show(line, progress, folder) or said
             if not said:
-                typer.echo(f"warning: no report for {folder}: its process ended without one; "
-                           f"`piezoctl report {folder}` writes it", err=True)
+                warn_no_report(folder, f"its process ended without one; `piezoctl report {folder}` writes it")
         finally:
             if progress is not None:
                 progress.stop()
@@ -117,7 +115,7 @@ class ReportAhead:
         if kind == "failed":
             if progress is not None:
                 progress.stop()
-            typer.echo(f"warning: no report for {folder}: {json.loads(rest)}", err=True)
+            warn_no_report(folder, json.loads(rest))
             return True
         return False
 
